@@ -1,0 +1,31 @@
+# The two commands: `make demo` (fetch MuJoCo if needed, build, run the simulator and the daemon
+# in real time for 10 s, print a summary) and `make test` (everything the tests need, then the
+# whole suite, formatting and lints).
+
+CARGO ?= cargo
+MUJOCO_LIB := third_party/mujoco/lib/libmujoco.so
+
+.PHONY: all setup build demo test lint clean-ipc
+
+all: build
+
+setup: $(MUJOCO_LIB)
+
+$(MUJOCO_LIB):
+	tools/setup-mujoco.sh
+
+build: setup
+	$(CARGO) build --release --workspace --bins
+
+demo: build
+	target/release/gaitd-demo --duration 10
+
+test: setup
+	$(CARGO) fmt --all --check
+	$(CARGO) build --workspace --bins
+	$(CARGO) test --workspace
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+lint: setup
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings

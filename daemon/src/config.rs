@@ -1,0 +1,233 @@
+//! Daemon configuration (TOML). Every field has a default; unknown fields and bad values are
+//! errors at start-up, never surprises in the loop.
+
+use std::path::Path;
+
+use serde::Deserialize;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Clocking {
+    /// Absolute-deadline timer at `rate_hz`.
+    Realtime,
+    /// One tick per received LowState (the simulator's lockstep mode).
+    Lockstep,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub clocking: Clocking,
+    /// Control rate, Hz.
+    pub rate_hz: f64,
+    /// Ticks without a fresh LowState after which the daemon commands damping.
+    pub stale_ticks_to_damp: u32,
+    /// Ticks of damping sent on shutdown before exiting.
+    pub shutdown_damping_ticks: u32,
+    /// Damping gain, N·m·s/rad, for damping commands.
+    pub damping_kd: f32,
+    /// Robot mass for the gravity feed-forward, kg.
+    pub robot_mass_kg: f32,
+    pub stand: StandConfig,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StandConfig {
+    /// Trunk height to stand at, m.
+    pub height_m: f32,
+    /// Time to go from the pose at start to the stand pose, s.
+    pub rise_time_s: f32,
+    pub kp: f32,
+    pub kd: f32,
+    /// Stiffness at the start of the rise (ramps up to `kp`), so a folded robot is not jerked.
+    pub kp_start: f32,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            clocking: Clocking::Realtime,
+            rate_hz: 330.0,
+            stale_ticks_to_damp: 2,
+            shutdown_damping_ticks: 10,
+            damping_kd: 3.0,
+            robot_mass_kg: 12.74,
+            stand: StandConfig::default(),
+        }
+    }
+}
+
+impl Default for StandConfig {
+    fn default() -> Self {
+        StandConfig {
+            height_m: 0.28,
+            rise_time_s: 1.5,
+            kp: 80.0,
+            kd: 2.0,
+            kp_start: 20.0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("config {path}: {message}")]
+    Parse { path: String, message: String },
+    #[error("config: {field} = {value} is invalid: {why}")]
+    Invalid {
+        field: &'static str,
+        value: String,
+        why: &'static str,
+    },
+}
+
+impl Config {
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml(&text).map_err(|e| match e {
+            ConfigError::Parse { message, .. } => ConfigError::Parse {
+                path: path.display().to_string(),
+                message,
+            },
+            other => other,
+        })
+    }
+
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: "<text>".into(),
+            message: e.to_string(),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        fn check(
+            ok: bool,
+            field: &'static str,
+            value: impl ToString,
+            why: &'static str,
+        ) -> Result<(), ConfigError> {
+            if ok {
+                Ok(())
+            } else {
+                Err(ConfigError::Invalid {
+                    field,
+                    value: value.to_string(),
+                    why,
+                })
+            }
+        }
+        check(
+            self.rate_hz.is_finite() && (10.0..=2000.0).contains(&self.rate_hz),
+            "rate_hz",
+            self.rate_hz,
+            "must be in 10..=2000",
+        )?;
+        check(
+            self.stale_ticks_to_damp >= 1,
+            "stale_ticks_to_damp",
+            self.stale_ticks_to_damp,
+            "must be ≥ 1",
+        )?;
+        check(
+            self.damping_kd.is_finite()
+                && self.damping_kd > 0.0
+                && self.damping_kd <= gaitd_schema::go1::KD_MAX,
+            "damping_kd",
+            self.damping_kd,
+            "must be in (0, 50]",
+        )?;
+        check(
+            self.robot_mass_kg.is_finite() && (5.0..=30.0).contains(&self.robot_mass_kg),
+            "robot_mass_kg",
+            self.robot_mass_kg,
+            "must be in 5..=30",
+        )?;
+        let s = &self.stand;
+        check(
+            s.height_m.is_finite()
+                && crate::kinematics::stand_pose(s.height_m).is_some()
+                && (0.15..=0.33).contains(&s.height_m),
+            "stand.height_m",
+            s.height_m,
+            "must be a reachable height in 0.15..=0.33",
+        )?;
+        check(
+            s.rise_time_s.is_finite() && (0.2..=10.0).contains(&s.rise_time_s),
+            "stand.rise_time_s",
+            s.rise_time_s,
+            "must be in 0.2..=10",
+        )?;
+        check(
+            s.kp.is_finite() && s.kp > 0.0 && s.kp <= gaitd_schema::go1::KP_MAX,
+            "stand.kp",
+            s.kp,
+            "must be in (0, 500]",
+        )?;
+        check(
+            s.kd.is_finite() && (0.0..=gaitd_schema::go1::KD_MAX).contains(&s.kd),
+            "stand.kd",
+            s.kd,
+            "must be in [0, 50]",
+        )?;
+        check(
+            s.kp_start.is_finite() && s.kp_start >= 0.0 && s.kp_start <= s.kp,
+            "stand.kp_start",
+            s.kp_start,
+            "must be in [0, kp]",
+        )?;
+        Ok(())
+    }
+
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate_hz).round() as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid() {
+        Config::default().validate().unwrap();
+        assert_eq!(Config::from_toml("").unwrap().rate_hz, 330.0);
+        assert_eq!(Config::default().period_ns(), 3_030_303);
+    }
+
+    #[test]
+    fn fields_parse() {
+        let c = Config::from_toml("clocking = \"lockstep\"\n[stand]\nheight_m = 0.26\n").unwrap();
+        assert_eq!(c.clocking, Clocking::Lockstep);
+        assert_eq!(c.stand.height_m, 0.26);
+        assert_eq!(c.stand.kp, StandConfig::default().kp);
+    }
+
+    #[test]
+    fn bad_configs_name_the_problem() {
+        let e = Config::from_toml("rate_hz = 0.0").unwrap_err().to_string();
+        assert!(e.contains("rate_hz"), "{e}");
+        let e = Config::from_toml("rate_hz = nan").unwrap_err().to_string();
+        assert!(e.contains("rate_hz"), "{e}");
+        let e = Config::from_toml("typo = 1").unwrap_err().to_string();
+        assert!(e.contains("typo"), "{e}");
+        let e = Config::from_toml("[stand]\nheight_m = 0.9")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("stand.height_m"), "{e}");
+        let e = Config::from_toml("clocking = \"fast\"").unwrap_err().to_string();
+        assert!(e.contains("clocking") || e.contains("fast"), "{e}");
+        let e = Config::from_toml("[stand]\nkp = 10.0\nkp_start = 20.0")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("kp_start"), "{e}");
+    }
+}

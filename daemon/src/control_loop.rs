@@ -1,0 +1,254 @@
+//! The control loop: LowState in → validate → controller → LowCmd out, once per tick, with
+//! telemetry published beside it. Everything is created before the first tick; the tick
+//! itself only reads, computes and sends.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use gaitd_ipc::{Ipc, IpcError, Listener, Notifier, Publisher, Subscriber, Topic, Wake};
+use gaitd_schema::validate::{accept, SeqEvent};
+use gaitd_schema::{operator_mode, LowCmd, LowState, Message, OperatorCmd, SeqTracker, Telemetry};
+
+use crate::config::{Clocking, Config};
+use crate::controller::{damping, StandController, TickInput};
+use crate::stats::LoopStats;
+use crate::timer::{monotonic_ns, Schedule};
+
+/// Limits on how long the loop runs (for demos and tests); `None` runs until a signal.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RunLimits {
+    pub max_ticks: Option<u64>,
+    pub max_duration: Option<Duration>,
+}
+
+/// The ports, created once.
+struct Ports {
+    state_sub: Subscriber<LowState>,
+    operator_sub: Subscriber<OperatorCmd>,
+    cmd_pub: Publisher<LowCmd>,
+    telemetry_pub: Publisher<Telemetry>,
+    cmd_ready: Notifier,
+    state_ready: Listener,
+}
+
+/// One loop's mutable data, preallocated (the mjData of the daemon).
+struct Workspace {
+    state: LowState,
+    have_state: bool,
+    state_seq: SeqTracker,
+    operator: OperatorCmd,
+    operator_seq: SeqTracker,
+    stale_ticks: u32,
+    cmd: LowCmd,
+    telemetry: Telemetry,
+    stats: LoopStats,
+    prev_wake_ns: u64,
+}
+
+pub struct ControlLoop {
+    cfg: Config,
+    ports: Ports,
+    controller: StandController,
+    ws: Workspace,
+}
+
+impl ControlLoop {
+    /// Opens every service (a schema mismatch fails here, at start-up) and allocates all state.
+    pub fn new(cfg: Config, ipc: &Ipc) -> Result<Self, IpcError> {
+        let session = gaitd_ipc::new_session_id();
+        let ports = Ports {
+            state_sub: ipc.subscriber(Topic::LowState)?,
+            operator_sub: ipc.subscriber(Topic::Operator)?,
+            cmd_pub: ipc.publisher(Topic::LowCmd, session)?,
+            telemetry_pub: ipc.publisher(Topic::Telemetry, session)?,
+            cmd_ready: ipc.notifier(Wake::Cmd)?,
+            state_ready: ipc.listener(Wake::State)?,
+        };
+        let mut operator = OperatorCmd::empty(0);
+        operator.mode = operator_mode::STAND;
+        let now = monotonic_ns();
+        let ws = Workspace {
+            state: LowState::empty(0),
+            have_state: false,
+            state_seq: SeqTracker::new(),
+            operator,
+            operator_seq: SeqTracker::new(),
+            stale_ticks: 0,
+            cmd: LowCmd::empty(session),
+            telemetry: Telemetry::empty(session),
+            stats: LoopStats::new(now),
+            prev_wake_ns: now,
+        };
+        let controller = StandController::new(&cfg);
+        Ok(ControlLoop {
+            cfg,
+            ports,
+            controller,
+            ws,
+        })
+    }
+
+    pub fn stats(&self) -> &LoopStats {
+        &self.ws.stats
+    }
+
+    /// Runs until `shutdown` is set or a limit is reached, then sends damping and returns.
+    pub fn run(&mut self, shutdown: &AtomicBool, limits: RunLimits) -> Result<(), IpcError> {
+        gaitd_ipc::tighten_timer_slack();
+        let start = monotonic_ns();
+        self.ws.stats = LoopStats::new(start);
+        let end_ns = limits.max_duration.map(|d| start + d.as_nanos() as u64);
+        let done = |ws: &Workspace| {
+            shutdown.load(Ordering::Relaxed)
+                || limits.max_ticks.is_some_and(|n| ws.stats.ticks >= n)
+                || end_ns.is_some_and(|e| monotonic_ns() >= e)
+        };
+        match self.cfg.clocking {
+            Clocking::Realtime => {
+                let mut schedule = Schedule::starting_at(start + self.cfg.period_ns(), self.cfg.period_ns());
+                while !done(&self.ws) {
+                    let wake = schedule.wait();
+                    self.realtime_tick(wake, schedule.period_ns())?;
+                }
+                self.shutdown_damping(Some(&mut schedule))
+            }
+            Clocking::Lockstep => {
+                while !done(&self.ws) {
+                    // Events can be missed across a peer restart, so poll the state too.
+                    self.ports.state_ready.wait(Duration::from_millis(50))?;
+                    if self.receive_state() {
+                        let now = monotonic_ns();
+                        self.tick(now, 0, 0)?;
+                    }
+                }
+                self.shutdown_damping(None)
+            }
+        }
+    }
+
+    fn realtime_tick(&mut self, wake: crate::timer::Wake, period_ns: u64) -> Result<(), IpcError> {
+        self.ws.stats.missed_deadlines += wake.skipped;
+        self.receive_state();
+        self.tick(wake.woke_ns, wake.deadline_ns, period_ns)?;
+        Ok(())
+    }
+
+    /// Drains the state subscriber; true if a new valid state arrived.
+    fn receive_state(&mut self) -> bool {
+        let mut fresh = false;
+        loop {
+            match self.ports.state_sub.try_recv() {
+                Ok(Some(msg)) => match accept(&msg, &mut self.ws.state_seq) {
+                    Ok(ev) => {
+                        if ev == SeqEvent::NewSession {
+                            self.ws.stats.peer_restarts += 1;
+                        }
+                        self.ws.state = msg;
+                        self.ws.have_state = true;
+                        fresh = true;
+                    }
+                    Err(r) => self.ws.stats.reject(r.reason()),
+                },
+                Ok(None) => break,
+                // A broken connection is a missing state, handled by the stale counter.
+                Err(_) => break,
+            }
+        }
+        if fresh {
+            self.ws.stale_ticks = 0;
+        } else {
+            self.ws.stale_ticks = self.ws.stale_ticks.saturating_add(1);
+        }
+        fresh
+    }
+
+    fn receive_operator(&mut self) {
+        while let Ok(Some(msg)) = self.ports.operator_sub.try_recv() {
+            match accept(&msg, &mut self.ws.operator_seq) {
+                Ok(_) => self.ws.operator = msg,
+                Err(r) => self.ws.stats.reject(r.reason()),
+            }
+        }
+    }
+
+    /// One control step after the state was read. `deadline_ns`/`period_ns` are 0 in lockstep.
+    fn tick(&mut self, woke_ns: u64, deadline_ns: u64, period_ns: u64) -> Result<(), IpcError> {
+        self.receive_operator();
+        let ws = &mut self.ws;
+        if ws.have_state && ws.stale_ticks > 0 {
+            ws.stats.stale_state_ticks += 1;
+        }
+        let input = TickInput {
+            state: ws.have_state.then_some(&ws.state),
+            stale_ticks: ws.stale_ticks,
+            operator_mode: ws.operator.mode,
+        };
+        self.controller.tick(&input, &mut ws.cmd);
+        ws.cmd.state_seq = if ws.have_state { ws.state.header.seq } else { 0 };
+        self.ports.cmd_pub.publish(&mut ws.cmd)?;
+        self.ports.cmd_ready.notify()?;
+        let sent_ns = ws.cmd.header.stamp_ns;
+        let late = period_ns > 0 && sent_ns > deadline_ns + period_ns;
+        if late {
+            ws.stats.missed_deadlines += 1;
+        }
+
+        let t = &mut ws.telemetry;
+        t.tick = ws.stats.ticks;
+        t.deadline_ns = deadline_ns;
+        t.state_seq = ws.cmd.state_seq;
+        t.wake_latency_ns = if deadline_ns > 0 {
+            woke_ns as i64 - deadline_ns as i64
+        } else {
+            0
+        };
+        t.period_ns = woke_ns as i64 - ws.prev_wake_ns as i64;
+        t.compute_ns = sent_ns as i64 - woke_ns as i64;
+        t.state_to_cmd_ns = if ws.have_state {
+            sent_ns as i64 - ws.state.header.stamp_ns as i64
+        } else {
+            0
+        };
+        t.plan_ns = 0;
+        t.missed_deadlines = ws.stats.missed_deadlines;
+        t.stale_state_ticks = ws.stats.stale_state_ticks;
+        t.rejects = ws.stats.rejects;
+        t.controller_state = self.controller.state_code();
+        // Telemetry is best effort: a full or missing profiler never stops the loop.
+        let _ = self.ports.telemetry_pub.publish(t);
+
+        let st = &mut ws.stats;
+        if deadline_ns > 0 {
+            LoopStats::record(&mut st.wake_latency, t.wake_latency_ns);
+        }
+        if st.ticks > 0 {
+            LoopStats::record(&mut st.period, t.period_ns);
+        }
+        LoopStats::record(&mut st.compute, t.compute_ns);
+        if ws.have_state {
+            LoopStats::record(&mut st.state_to_cmd, t.state_to_cmd_ns);
+        }
+        st.ticks += 1;
+        st.last_ns = sent_ns;
+        ws.prev_wake_ns = woke_ns;
+        Ok(())
+    }
+
+    /// Sends damping for a few ticks so the robot sits down softly, whatever happens next.
+    fn shutdown_damping(&mut self, schedule: Option<&mut Schedule>) -> Result<(), IpcError> {
+        let n = self.cfg.shutdown_damping_ticks;
+        let mut schedule = schedule;
+        for _ in 0..n {
+            if let Some(s) = schedule.as_deref_mut() {
+                s.wait();
+            } else {
+                std::thread::sleep(Duration::from_nanos(self.cfg.period_ns()));
+            }
+            damping(&mut self.ws.cmd, self.cfg.damping_kd);
+            self.ws.cmd.state_seq = self.ws.state.header.seq;
+            self.ports.cmd_pub.publish(&mut self.ws.cmd)?;
+            self.ports.cmd_ready.notify()?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,112 @@
+//! Loop statistics: fixed-bound histograms allocated at start-up (recording never resizes
+//! them) and the summary printed at exit.
+
+use std::fmt::Write as _;
+
+use gaitd_schema::{RejectReason, NUM_REJECT_REASONS};
+use hdrhistogram::Histogram;
+
+const MAX_NS: u64 = 10_000_000_000;
+
+pub struct LoopStats {
+    pub ticks: u64,
+    pub missed_deadlines: u64,
+    pub stale_state_ticks: u64,
+    pub rejects: [u32; NUM_REJECT_REASONS],
+    pub peer_restarts: u64,
+    pub started_ns: u64,
+    pub last_ns: u64,
+    pub wake_latency: Histogram<u64>,
+    pub compute: Histogram<u64>,
+    pub state_to_cmd: Histogram<u64>,
+    pub period: Histogram<u64>,
+}
+
+fn histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, MAX_NS, 3).expect("static histogram bounds are valid")
+}
+
+impl LoopStats {
+    pub fn new(now_ns: u64) -> Self {
+        LoopStats {
+            ticks: 0,
+            missed_deadlines: 0,
+            stale_state_ticks: 0,
+            rejects: [0; NUM_REJECT_REASONS],
+            peer_restarts: 0,
+            started_ns: now_ns,
+            last_ns: now_ns,
+            wake_latency: histogram(),
+            compute: histogram(),
+            state_to_cmd: histogram(),
+            period: histogram(),
+        }
+    }
+
+    /// Records a value clamped into the histogram's fixed range (never resizes).
+    pub fn record(h: &mut Histogram<u64>, ns: i64) {
+        h.saturating_record((ns.max(1) as u64).min(MAX_NS));
+    }
+
+    pub fn reject(&mut self, r: RejectReason) {
+        self.rejects[r as usize] = self.rejects[r as usize].saturating_add(1);
+    }
+
+    pub fn summary(&self) -> String {
+        let secs = (self.last_ns.saturating_sub(self.started_ns)) as f64 * 1e-9;
+        let rate = if secs > 0.0 { self.ticks as f64 / secs } else { 0.0 };
+        let mut s = String::new();
+        let _ = writeln!(s, "gaitd loop summary");
+        let _ = writeln!(
+            s,
+            "  ticks {}  over {:.2} s  rate {:.1} Hz",
+            self.ticks, secs, rate
+        );
+        let _ = writeln!(
+            s,
+            "  missed deadlines {}  stale-state ticks {}  peer restarts {}",
+            self.missed_deadlines, self.stale_state_ticks, self.peer_restarts
+        );
+        let _ = writeln!(
+            s,
+            "  {:<22} {:>9} {:>9} {:>9} {:>9} {:>9}",
+            "µs", "p50", "p99", "p99.9", "max", "n"
+        );
+        for (name, h) in [
+            ("wake latency", &self.wake_latency),
+            ("compute", &self.compute),
+            ("state → command", &self.state_to_cmd),
+            ("tick period", &self.period),
+        ] {
+            if h.is_empty() {
+                continue;
+            }
+            let us = |q: f64| h.value_at_quantile(q) as f64 / 1000.0;
+            let _ = writeln!(
+                s,
+                "  {:<22} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9}",
+                name,
+                us(0.5),
+                us(0.99),
+                us(0.999),
+                h.max() as f64 / 1000.0,
+                h.len()
+            );
+        }
+        let rejected: Vec<String> = RejectReason::ALL
+            .iter()
+            .filter(|r| self.rejects[**r as usize] > 0)
+            .map(|r| format!("{} {}", r.name(), self.rejects[*r as usize]))
+            .collect();
+        let _ = writeln!(
+            s,
+            "  rejected messages: {}",
+            if rejected.is_empty() {
+                "none".into()
+            } else {
+                rejected.join(", ")
+            }
+        );
+        s
+    }
+}

@@ -1,0 +1,102 @@
+//! Absolute-deadline periodic timer on CLOCK_MONOTONIC: sleeping to an absolute time means a
+//! late wake-up does not push every later tick back (no drift).
+
+pub use gaitd_ipc::{monotonic_ns, sleep_until};
+
+/// The periodic schedule: deadline k = start + k·period.
+#[derive(Debug, Clone, Copy)]
+pub struct Schedule {
+    period_ns: u64,
+    next_ns: u64,
+}
+
+/// What happened at one wake-up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Wake {
+    /// The deadline this tick serves.
+    pub deadline_ns: u64,
+    pub woke_ns: u64,
+    /// Whole periods that passed without a tick (the process was not scheduled in time).
+    pub skipped: u64,
+}
+
+impl Schedule {
+    pub fn starting_at(first_ns: u64, period_ns: u64) -> Self {
+        Schedule {
+            period_ns,
+            next_ns: first_ns,
+        }
+    }
+
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// Sleeps to the next deadline and advances the schedule. A wake-up more than one period
+    /// late skips the ticks it missed (they are reported, never run late in a burst).
+    pub fn wait(&mut self) -> Wake {
+        sleep_until(self.next_ns);
+        let woke = monotonic_ns();
+        self.observe(woke)
+    }
+
+    /// The schedule arithmetic of [`Schedule::wait`] for a wake-up at `woke_ns`.
+    pub fn observe(&mut self, woke_ns: u64) -> Wake {
+        let mut deadline = self.next_ns;
+        let mut skipped = 0;
+        if woke_ns >= deadline + self.period_ns {
+            skipped = (woke_ns - deadline) / self.period_ns;
+            deadline += skipped * self.period_ns;
+        }
+        self.next_ns = deadline + self.period_ns;
+        Wake {
+            deadline_ns: deadline,
+            woke_ns,
+            skipped,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn on_time_ticks_keep_the_grid() {
+        let mut s = Schedule::starting_at(1000, 100);
+        assert_eq!(
+            s.observe(1003),
+            Wake {
+                deadline_ns: 1000,
+                woke_ns: 1003,
+                skipped: 0
+            }
+        );
+        assert_eq!(
+            s.observe(1150),
+            Wake {
+                deadline_ns: 1100,
+                woke_ns: 1150,
+                skipped: 0
+            }
+        );
+        // Late wake-ups do not shift later deadlines.
+        assert_eq!(s.observe(1201).deadline_ns, 1200);
+    }
+
+    #[test]
+    fn oversleeping_skips_missed_ticks() {
+        let mut s = Schedule::starting_at(1000, 100);
+        let w = s.observe(1350);
+        assert_eq!(w.skipped, 3);
+        assert_eq!(w.deadline_ns, 1300);
+        assert_eq!(s.observe(1400).deadline_ns, 1400);
+    }
+
+    #[test]
+    fn sleep_until_waits_for_the_deadline() {
+        let t0 = monotonic_ns();
+        sleep_until(t0 + 2_000_000);
+        assert!(monotonic_ns() >= t0 + 2_000_000);
+    }
+}

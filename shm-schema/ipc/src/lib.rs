@@ -1,0 +1,571 @@
+//! iceoryx2 transport for the gaitd schema: one service per message topic, created with the
+//! schema version and layout hash as service attributes, so a process built against another
+//! schema gets a clear error when it connects instead of reading garbage.
+//!
+//! Ports are not `Send` (an iceoryx2 property): create them on the thread that uses them.
+
+use std::fmt;
+use std::time::Duration;
+
+use gaitd_schema::{Message, SCHEMA_LAYOUT_HASH, SCHEMA_VERSION};
+use iceoryx2::prelude::*;
+use iceoryx2::service::attribute::AttributeVerifier;
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+
+pub use iceoryx2;
+
+/// The default service-name prefix; tests and parallel set-ups pick their own.
+pub const DEFAULT_PREFIX: &str = "gaitd";
+/// Environment variable that overrides the prefix for every gaitd process.
+pub const PREFIX_ENV: &str = "GAITD_SERVICE_PREFIX";
+
+const ATTR_VERSION: &str = "gaitd.schema_version";
+const ATTR_LAYOUT: &str = "gaitd.layout_hash";
+
+/// A message channel and its quality of service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Topic {
+    /// Robot → controller.
+    LowState,
+    /// Controller → robot.
+    LowCmd,
+    /// Operator → controller.
+    Operator,
+    /// Simulator → evaluation only.
+    Truth,
+    /// Controller → profilers.
+    Telemetry,
+}
+
+impl Topic {
+    pub const fn name(self) -> &'static str {
+        match self {
+            Topic::LowState => "low_state",
+            Topic::LowCmd => "low_cmd",
+            Topic::Operator => "operator",
+            Topic::Truth => "truth",
+            Topic::Telemetry => "telemetry",
+        }
+    }
+
+    /// Samples a subscriber may queue. Control channels keep only the newest value (a stale
+    /// state or command is worse than none); observers get a deep queue so they see every tick.
+    const fn buffer(self) -> usize {
+        match self {
+            Topic::LowState | Topic::LowCmd | Topic::Operator => 1,
+            Topic::Truth | Topic::Telemetry => 4096,
+        }
+    }
+}
+
+/// Wake-up events that pair with a topic: "a new message is there".
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// The robot published a LowState.
+    State,
+    /// The controller published a LowCmd.
+    Cmd,
+}
+
+impl Wake {
+    const fn name(self) -> &'static str {
+        match self {
+            Wake::State => "low_state.ready",
+            Wake::Cmd => "low_cmd.ready",
+        }
+    }
+}
+
+#[derive(Debug)]
+pub enum IpcError {
+    /// The service exists but was made by a process with another schema.
+    SchemaMismatch {
+        service: String,
+        detail: String,
+    },
+    /// Anything else iceoryx2 reported.
+    Iceoryx {
+        what: String,
+        service: String,
+        detail: String,
+    },
+    BadName {
+        name: String,
+        detail: String,
+    },
+}
+
+impl fmt::Display for IpcError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            IpcError::SchemaMismatch { service, detail } => write!(
+                f,
+                "service '{service}' speaks another schema than this build (schema version {SCHEMA_VERSION}, \
+                 layout hash {SCHEMA_LAYOUT_HASH:#018x}); rebuild both processes from the same source ({detail})"
+            ),
+            IpcError::Iceoryx { what, service, detail } => {
+                write!(f, "{what} '{service}' failed: {detail}")
+            }
+            IpcError::BadName { name, detail } => write!(f, "invalid service name '{name}': {detail}"),
+        }
+    }
+}
+
+impl std::error::Error for IpcError {}
+
+/// A process's connection: one iceoryx2 node and the service-name prefix.
+pub struct Ipc {
+    node: Node<ipc::Service>,
+    prefix: String,
+}
+
+/// The prefix from `GAITD_SERVICE_PREFIX`, or the default.
+pub fn prefix_from_env() -> String {
+    std::env::var(PREFIX_ENV).unwrap_or_else(|_| DEFAULT_PREFIX.to_string())
+}
+
+impl Ipc {
+    /// Creates the node `node_name` and removes resources left by dead gaitd processes.
+    /// iceoryx2's own signal handling is off: each binary installs its own.
+    pub fn new(prefix: &str, node_name: &str) -> Result<Self, IpcError> {
+        // iceoryx2 warns on stdout that it runs without a config file; keep its errors only
+        // (IOX2_LOG_LEVEL still overrides).
+        set_log_level_from_env_or(LogLevel::Error);
+        let name = NodeName::new(node_name).map_err(|e| IpcError::BadName {
+            name: node_name.into(),
+            detail: format!("{e:?}"),
+        })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| IpcError::Iceoryx {
+                what: "creating node".into(),
+                service: node_name.into(),
+                detail: format!("{e:?}"),
+            })?;
+        // A crashed peer leaves its ports registered; without this a restarted process could
+        // find the publisher slots full.
+        node.try_cleanup_dead_nodes();
+        Ok(Ipc {
+            node,
+            prefix: prefix.to_string(),
+        })
+    }
+
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    fn service_name(&self, leaf: &str) -> Result<ServiceName, IpcError> {
+        let full = format!("{}/{}", self.prefix, leaf);
+        ServiceName::new(&full).map_err(|e| IpcError::BadName {
+            name: full,
+            detail: format!("{e:?}"),
+        })
+    }
+
+    fn verifier() -> AttributeVerifier {
+        AttributeVerifier::new()
+            .require(
+                &ATTR_VERSION.try_into().unwrap(),
+                &SCHEMA_VERSION.to_string().as_str().try_into().unwrap(),
+            )
+            .and_then(|v| {
+                v.require(
+                    &ATTR_LAYOUT.try_into().unwrap(),
+                    &format!("{SCHEMA_LAYOUT_HASH:016x}").as_str().try_into().unwrap(),
+                )
+            })
+            .expect("static attribute keys and values are valid")
+    }
+
+    fn open_pubsub<M: Message + ZeroCopySend + fmt::Debug>(
+        &self,
+        topic: Topic,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, M, ()>, IpcError>
+    {
+        let name = self.service_name(topic.name())?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<M>()
+            .history_size(1)
+            .subscriber_max_buffer_size(topic.buffer())
+            .enable_safe_overflow(true)
+            .max_publishers(4)
+            .max_subscribers(16)
+            .max_nodes(32)
+            .open_or_create_with_attributes(&Self::verifier())
+            .map_err(|e| pubsub_error(&name, e))
+    }
+
+    /// A publisher for `M` on `topic`; it stamps every header.
+    pub fn publisher<M: Message + ZeroCopySend + fmt::Debug>(
+        &self,
+        topic: Topic,
+        session: u64,
+    ) -> Result<Publisher<M>, IpcError> {
+        let service = self.open_pubsub::<M>(topic)?;
+        let port = service
+            .publisher_builder()
+            .create()
+            .map_err(|e| IpcError::Iceoryx {
+                what: "creating a publisher on".into(),
+                service: topic.name().into(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Publisher {
+            port,
+            session,
+            seq: 0,
+        })
+    }
+
+    /// A subscriber for `M` on `topic`.
+    pub fn subscriber<M: Message + ZeroCopySend + fmt::Debug>(
+        &self,
+        topic: Topic,
+    ) -> Result<Subscriber<M>, IpcError> {
+        let service = self.open_pubsub::<M>(topic)?;
+        let port = service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| IpcError::Iceoryx {
+                what: "creating a subscriber on".into(),
+                service: topic.name().into(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Subscriber { port })
+    }
+
+    fn open_event(
+        &self,
+        wake: Wake,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+        let name = self.service_name(wake.name())?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(8)
+            .max_listeners(8)
+            .max_nodes(32)
+            .open_or_create_with_attributes(&Self::verifier())
+            .map_err(|e| event_error(&name, e))
+    }
+
+    pub fn notifier(&self, wake: Wake) -> Result<Notifier, IpcError> {
+        let port = self
+            .open_event(wake)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| IpcError::Iceoryx {
+                what: "creating a notifier on".into(),
+                service: wake.name().into(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Notifier { port })
+    }
+
+    pub fn listener(&self, wake: Wake) -> Result<Listener, IpcError> {
+        let port = self
+            .open_event(wake)?
+            .listener_builder()
+            .create()
+            .map_err(|e| IpcError::Iceoryx {
+                what: "creating a listener on".into(),
+                service: wake.name().into(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(Listener { port })
+    }
+}
+
+fn pubsub_error(name: &ServiceName, e: PublishSubscribeOpenOrCreateError) -> IpcError {
+    use PublishSubscribeOpenError as O;
+    match e {
+        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+            O::IncompatibleAttributes | O::IncompatibleTypes,
+        ) => IpcError::SchemaMismatch {
+            service: name.to_string(),
+            detail: format!("{e:?}"),
+        },
+        other => IpcError::Iceoryx {
+            what: "opening service".into(),
+            service: name.to_string(),
+            detail: format!("{other:?}"),
+        },
+    }
+}
+
+fn event_error(name: &ServiceName, e: EventOpenOrCreateError) -> IpcError {
+    let detail = format!("{e:?}");
+    if detail.contains("IncompatibleAttributes") {
+        IpcError::SchemaMismatch {
+            service: name.to_string(),
+            detail,
+        }
+    } else {
+        IpcError::Iceoryx {
+            what: "opening event service".into(),
+            service: name.to_string(),
+            detail,
+        }
+    }
+}
+
+/// Monotonic clock in nanoseconds (CLOCK_MONOTONIC), the time base of every header stamp.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime only writes into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Asks the kernel to wake this thread within 1 µs of its timers instead of the default
+/// 50 µs slack: periodic loops call it once at start-up.
+pub fn tighten_timer_slack() {
+    // SAFETY: PR_SET_TIMERSLACK takes a plain integer and affects only the calling thread.
+    unsafe {
+        libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0);
+    }
+}
+
+/// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute, so late wake-ups do not drift);
+/// returns early only if a signal interrupts, so callers can check their shutdown flag.
+pub fn sleep_until(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: plain syscall with a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
+    unsafe {
+        libc::clock_nanosleep(
+            libc::CLOCK_MONOTONIC,
+            libc::TIMER_ABSTIME,
+            &ts,
+            std::ptr::null_mut(),
+        );
+    }
+}
+
+/// A session id for a new publisher process: unique per start (time and pid).
+pub fn new_session_id() -> u64 {
+    monotonic_ns() ^ ((std::process::id() as u64) << 48) | 1
+}
+
+pub struct Publisher<M: Message + ZeroCopySend + fmt::Debug> {
+    port: iceoryx2::port::publisher::Publisher<ipc::Service, M, ()>,
+    session: u64,
+    seq: u64,
+}
+
+impl<M: Message + ZeroCopySend + fmt::Debug> Publisher<M> {
+    /// Stamps `msg`'s header (session, next sequence number, monotonic time) and sends it.
+    /// Returns the sequence number used.
+    pub fn publish(&mut self, msg: &mut M) -> Result<u64, IpcError> {
+        self.seq += 1;
+        let h = msg.header_mut();
+        h.session = self.session;
+        h.seq = self.seq;
+        h.stamp_ns = monotonic_ns();
+        self.send_raw(msg)?;
+        Ok(self.seq)
+    }
+
+    /// Sends `msg` exactly as given (tests use it to inject malformed headers).
+    pub fn send_raw(&self, msg: &M) -> Result<(), IpcError> {
+        let sample = self.port.loan_uninit().map_err(|e| IpcError::Iceoryx {
+            what: "loaning a sample from".into(),
+            service: "publisher".into(),
+            detail: format!("{e:?}"),
+        })?;
+        sample.write_payload(*msg).send().map_err(|e| IpcError::Iceoryx {
+            what: "sending on".into(),
+            service: "publisher".into(),
+            detail: format!("{e:?}"),
+        })?;
+        Ok(())
+    }
+
+    pub fn session(&self) -> u64 {
+        self.session
+    }
+
+    pub fn last_seq(&self) -> u64 {
+        self.seq
+    }
+}
+
+pub struct Subscriber<M: Message + ZeroCopySend + fmt::Debug> {
+    port: iceoryx2::port::subscriber::Subscriber<ipc::Service, M, ()>,
+}
+
+impl<M: Message + ZeroCopySend + fmt::Debug> Subscriber<M> {
+    /// The next queued message, copied out of shared memory, or None.
+    pub fn try_recv(&self) -> Result<Option<M>, IpcError> {
+        match self.port.receive() {
+            Ok(Some(sample)) => Ok(Some(*sample)),
+            Ok(None) => Ok(None),
+            Err(e) => Err(IpcError::Iceoryx {
+                what: "receiving on".into(),
+                service: "subscriber".into(),
+                detail: format!("{e:?}"),
+            }),
+        }
+    }
+}
+
+pub struct Notifier {
+    port: iceoryx2::port::notifier::Notifier<ipc::Service>,
+}
+
+impl Notifier {
+    pub fn notify(&self) -> Result<(), IpcError> {
+        self.port.notify().map(|_| ()).map_err(|e| IpcError::Iceoryx {
+            what: "notifying".into(),
+            service: "event".into(),
+            detail: format!("{e:?}"),
+        })
+    }
+}
+
+pub struct Listener {
+    port: iceoryx2::port::listener::Listener<ipc::Service>,
+}
+
+impl Listener {
+    /// Waits up to `timeout` for at least one event; true if one arrived. Drains all pending.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, IpcError> {
+        let mut got = false;
+        match self.port.timed_wait(|_| got = true, timeout) {
+            Ok(_) => Ok(got),
+            // A signal woke us: the caller checks its shutdown flag.
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(got),
+            Err(e) => Err(IpcError::Iceoryx {
+                what: "waiting on".into(),
+                service: "event".into(),
+                detail: format!("{e:?}"),
+            }),
+        }
+    }
+
+    /// Drains pending events without blocking; true if there were any.
+    pub fn drain(&self) -> Result<bool, IpcError> {
+        let mut got = false;
+        self.port
+            .try_wait(|_| got = true)
+            .map_err(|e| IpcError::Iceoryx {
+                what: "polling".into(),
+                service: "event".into(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok(got)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gaitd_schema::{LowState, Validate};
+
+    fn prefix(test: &str) -> String {
+        format!("gaitd-test-{}-{test}", std::process::id())
+    }
+
+    #[test]
+    fn messages_round_trip_with_stamped_headers() {
+        let ipc = Ipc::new(&prefix("roundtrip"), "t").unwrap();
+        let sub = ipc.subscriber::<LowState>(Topic::LowState).unwrap();
+        let mut publ = ipc.publisher::<LowState>(Topic::LowState, 42).unwrap();
+        let mut m = LowState::empty(0);
+        m.q = [0.0, 0.9, -1.8, 0.5, 0.9, -1.8, 0.0, 0.9, -1.8, 0.0, 0.9, -1.8];
+        m.temperature_c = [25.0; 12];
+        let seq = publ.publish(&mut m).unwrap();
+        let got = sub.try_recv().unwrap().expect("a sample");
+        assert_eq!(got.q[3], 0.5);
+        assert_eq!(got.header.seq, seq);
+        assert_eq!(got.header.session, 42);
+        assert!(got.header.stamp_ns > 0);
+        got.validate().unwrap();
+        // Latest-value semantics: two sends, one queued sample, the newer.
+        m.q[3] = 0.6;
+        publ.publish(&mut m).unwrap();
+        m.q[3] = 0.7;
+        publ.publish(&mut m).unwrap();
+        assert_eq!(sub.try_recv().unwrap().unwrap().q[3], 0.7);
+        assert!(sub.try_recv().unwrap().is_none());
+    }
+
+    #[test]
+    fn a_service_of_another_schema_is_a_clear_error() {
+        let p = prefix("mismatch");
+        let ipc = Ipc::new(&p, "t").unwrap();
+        // Somebody built against schema version 0 created the service first.
+        let name = ServiceName::new(&format!("{p}/low_state")).unwrap();
+        let spec = iceoryx2::service::attribute::AttributeSpecifier::new()
+            .define(&ATTR_VERSION.try_into().unwrap(), &"0".try_into().unwrap())
+            .unwrap()
+            .define(
+                &ATTR_LAYOUT.try_into().unwrap(),
+                &"0000000000000000".try_into().unwrap(),
+            )
+            .unwrap();
+        let _other = ipc
+            .node()
+            .service_builder(&name)
+            .publish_subscribe::<LowState>()
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .create_with_attributes(&spec)
+            .unwrap();
+        let err = ipc
+            .subscriber::<LowState>(Topic::LowState)
+            .err()
+            .expect("must fail");
+        assert!(matches!(err, IpcError::SchemaMismatch { .. }), "{err:?}");
+        assert!(err.to_string().contains("another schema"), "{err}");
+    }
+
+    #[test]
+    fn a_different_payload_type_is_a_schema_mismatch() {
+        let p = prefix("types");
+        let ipc = Ipc::new(&p, "t").unwrap();
+        let _state = ipc.subscriber::<LowState>(Topic::LowState).unwrap();
+        // Opening the LowState service as if it carried LowCmd.
+        let name = ServiceName::new(&format!("{p}/low_state")).unwrap();
+        let r = ipc
+            .node()
+            .service_builder(&name)
+            .publish_subscribe::<gaitd_schema::LowCmd>()
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create_with_attributes(&Ipc::verifier());
+        let Err(e) = r else {
+            panic!("opening as another type must fail")
+        };
+        let err = pubsub_error(&name, e);
+        assert!(matches!(err, IpcError::SchemaMismatch { .. }), "{err:?}");
+    }
+
+    #[test]
+    fn events_wake_listeners() {
+        let ipc = Ipc::new(&prefix("events"), "t").unwrap();
+        let l = ipc.listener(Wake::State).unwrap();
+        let n = ipc.notifier(Wake::State).unwrap();
+        assert!(!l.drain().unwrap());
+        n.notify().unwrap();
+        assert!(l.wait(Duration::from_secs(1)).unwrap());
+        assert!(!l.wait(Duration::from_millis(1)).unwrap());
+    }
+}

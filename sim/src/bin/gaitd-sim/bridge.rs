@@ -1,0 +1,276 @@
+//! The simulator side of the wire: steps the Go1 environment and exchanges messages, either in
+//! lockstep (one tick per command) or paced to the wall clock like the real robot.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::anyhow;
+use gaitd_ipc::{monotonic_ns, sleep_until, Ipc, Listener, Notifier, Publisher, Subscriber, Topic, Wake};
+use gaitd_schema::validate::accept;
+use gaitd_schema::{LowCmd, LowState, Message, OperatorCmd, SeqTracker, SimTruth};
+use gaitd_sim::env::Go1Env;
+use gaitd_sim::episode_log::EpisodeLog;
+use gaitd_sim::model::Go1Model;
+use gaitd_sim::scenario::Scenario;
+
+use crate::summary::Summary;
+use crate::{fail, Cli, Failure};
+
+/// How many published states are remembered to judge command lateness.
+const STATE_TIMES: usize = 64;
+
+struct Ports {
+    state_pub: Publisher<LowState>,
+    truth_pub: Publisher<SimTruth>,
+    operator_pub: Option<Publisher<OperatorCmd>>,
+    cmd_sub: Subscriber<LowCmd>,
+    state_ready: Notifier,
+    cmd_ready: Listener,
+}
+
+pub struct Bridge {
+    env: Go1Env,
+    scenario: Scenario,
+    ports: Ports,
+    log: Option<EpisodeLog>,
+    state: LowState,
+    truth: SimTruth,
+    operator: OperatorCmd,
+    cmd: LowCmd,
+    cmd_seq: SeqTracker,
+    /// (seq, wall ns) of recent states, for lateness.
+    state_times: [(u64, u64); STATE_TIMES],
+    tick: u64,
+    next_push: usize,
+    summary: Summary,
+    // Real-time options.
+    state_period_s: f64,
+    cmd_timeout_s: f64,
+    late_ns: u64,
+}
+
+impl Bridge {
+    pub fn new(cli: &Cli, scenario: &Scenario, model: Arc<Go1Model>, ipc: &Ipc) -> Result<Self, Failure> {
+        let session = gaitd_ipc::new_session_id();
+        let ipc_err = |e: gaitd_ipc::IpcError| fail(3)(e.into());
+        let ports = Ports {
+            state_pub: ipc.publisher(Topic::LowState, session).map_err(ipc_err)?,
+            truth_pub: ipc.publisher(Topic::Truth, session).map_err(ipc_err)?,
+            operator_pub: if cli.no_operator {
+                None
+            } else {
+                Some(ipc.publisher(Topic::Operator, session).map_err(ipc_err)?)
+            },
+            cmd_sub: ipc.subscriber(Topic::LowCmd).map_err(ipc_err)?,
+            state_ready: ipc.notifier(Wake::State).map_err(ipc_err)?,
+            cmd_ready: ipc.listener(Wake::Cmd).map_err(ipc_err)?,
+        };
+        let mass = model.total_mass();
+        let env = Go1Env::new(model, scenario.env_config());
+        let log = match &cli.log {
+            Some(p) => Some(
+                EpisodeLog::create(p).map_err(|e| fail(2)(anyhow!("episode log {}: {e}", p.display())))?,
+            ),
+            None => None,
+        };
+        let control_dt = env.control_dt();
+        Ok(Bridge {
+            env,
+            scenario: scenario.clone(),
+            ports,
+            log,
+            state: LowState::empty(session),
+            truth: SimTruth::empty(session),
+            operator: OperatorCmd::empty(session),
+            cmd: LowCmd::empty(0),
+            cmd_seq: SeqTracker::new(),
+            state_times: [(0, 0); STATE_TIMES],
+            tick: 0,
+            next_push: 0,
+            summary: Summary::new(cli.lockstep, mass, control_dt),
+            state_period_s: 1.0 / cli.state_rate_hz,
+            cmd_timeout_s: cli.cmd_timeout_ms * 1e-3,
+            late_ns: (cli.late_ms * 1e6) as u64,
+        })
+    }
+
+    fn publish_state(&mut self) -> Result<u64, Failure> {
+        self.env.fill_state(&mut self.state);
+        let seq = self
+            .ports
+            .state_pub
+            .publish(&mut self.state)
+            .map_err(|e| fail(1)(e.into()))?;
+        self.state_times[(seq as usize) % STATE_TIMES] = (seq, self.state.header.stamp_ns);
+        self.ports.state_ready.notify().map_err(|e| fail(1)(e.into()))?;
+        Ok(seq)
+    }
+
+    fn publish_operator(&mut self) -> Result<(), Failure> {
+        let Some(p) = self.ports.operator_pub.as_mut() else {
+            return Ok(());
+        };
+        let header = self.operator.header;
+        self.operator = self.scenario.command_at(self.env.time());
+        self.operator.header = header;
+        p.publish(&mut self.operator).map_err(|e| fail(1)(e.into()))?;
+        Ok(())
+    }
+
+    /// Pushes whose start time has come.
+    fn apply_pushes(&mut self) {
+        while let Some(p) = self.scenario.pushes.get(self.next_push) {
+            if p.t > self.env.time() {
+                break;
+            }
+            self.env.apply_push(p.force, p.duration_s);
+            self.next_push += 1;
+        }
+    }
+
+    /// End of a control tick: truth out, log row, summary.
+    fn end_tick(&mut self) -> Result<(), Failure> {
+        self.tick += 1;
+        self.env.fill_truth(&mut self.truth);
+        let _ = self.ports.truth_pub.publish(&mut self.truth);
+        self.summary.record_tick(&self.truth);
+        if let Some(log) = self.log.as_mut() {
+            self.env.fill_state(&mut self.state);
+            log.record(self.tick, &self.state, &self.cmd, &self.truth)
+                .map_err(|e| fail(1)(anyhow!("writing the episode log: {e}")))?;
+        }
+        Ok(())
+    }
+
+    /// Takes every queued command; returns the newest valid one's state_seq.
+    fn receive_commands(&mut self) -> Option<u64> {
+        let mut newest = None;
+        while let Ok(Some(msg)) = self.ports.cmd_sub.try_recv() {
+            match accept(&msg, &mut self.cmd_seq) {
+                Ok(_) => {
+                    self.summary.commands += 1;
+                    self.cmd = msg;
+                    newest = Some(msg.state_seq);
+                }
+                Err(r) => self.summary.rejects[r.reason() as usize] += 1,
+            }
+        }
+        newest
+    }
+
+    pub fn run_lockstep(&mut self, shutdown: &AtomicBool, timeout_s: f64) -> Result<(), Failure> {
+        let timeout_ns = (timeout_s * 1e9) as u64;
+        let started = monotonic_ns();
+        while self.env.time() < self.scenario.duration_s - 0.5 * self.env.control_dt() {
+            self.publish_operator()?;
+            let first_seq = self.publish_state()?;
+            let wait_start = monotonic_ns();
+            let mut last_publish = wait_start;
+            loop {
+                if shutdown.load(Ordering::Relaxed) {
+                    self.summary.wall_s = (monotonic_ns() - started) as f64 * 1e-9;
+                    return Ok(());
+                }
+                self.ports
+                    .cmd_ready
+                    .wait(Duration::from_millis(20))
+                    .map_err(|e| fail(1)(e.into()))?;
+                if self.receive_commands().is_some_and(|s| s >= first_seq) {
+                    break;
+                }
+                let now = monotonic_ns();
+                if now - wait_start > timeout_ns {
+                    return Err(fail(1)(anyhow!(
+                        "lockstep: no command for {timeout_s} s at tick {} (is gaitd running with --lockstep and the same prefix?)",
+                        self.tick
+                    )));
+                }
+                // A controller that connected late gets the state again (same physics, new seq).
+                if now - last_publish > 200_000_000 {
+                    self.publish_state()?;
+                    last_publish = now;
+                }
+            }
+            self.env.set_command(&self.cmd);
+            self.apply_pushes();
+            self.env.step_tick();
+            self.end_tick()?;
+        }
+        self.summary.wall_s = (monotonic_ns() - started) as f64 * 1e-9;
+        Ok(())
+    }
+
+    pub fn run_realtime(&mut self, shutdown: &AtomicBool) -> Result<(), Failure> {
+        gaitd_ipc::tighten_timer_slack();
+        let dt = self.env.physics_dt();
+        let dt_ns = (dt * 1e9) as u64;
+        let substeps = self.env.substeps() as u64;
+        let start = monotonic_ns();
+        let mut k: u64 = 0;
+        let mut next_state_t = 0.0;
+        let mut last_cmd_t: Option<f64> = None;
+        let mut got_cmd_this_tick = false;
+        let mut damped = true;
+        self.publish_operator()?;
+        while self.env.time() < self.scenario.duration_s - 0.5 * dt && !shutdown.load(Ordering::Relaxed) {
+            let due = start + (k + 1) * dt_ns;
+            let now = monotonic_ns();
+            if now < due {
+                sleep_until(due);
+            } else if now > due + 10 * dt_ns {
+                self.summary.overruns += 1;
+            }
+            if let Some(seq) = self.receive_commands() {
+                let (s, t) = self.state_times[(seq as usize) % STATE_TIMES];
+                if s == seq && monotonic_ns().saturating_sub(t) > self.late_ns {
+                    self.summary.late_commands += 1;
+                }
+                self.env.set_command(&self.cmd);
+                last_cmd_t = Some(self.env.time());
+                got_cmd_this_tick = true;
+                damped = false;
+            }
+            if let Some(t) = last_cmd_t {
+                if !damped && self.env.time() - t > self.cmd_timeout_s {
+                    // The controller went quiet: hold was tried, now make the robot safe.
+                    self.env.set_damping(3.0);
+                    damped = true;
+                    self.summary.damping_timeouts += 1;
+                }
+            }
+            self.apply_pushes();
+            self.env.step_substep();
+            k += 1;
+            if self.env.time() + 1e-9 >= next_state_t {
+                self.publish_state()?;
+                next_state_t += self.state_period_s;
+            }
+            if k.is_multiple_of(substeps) {
+                if last_cmd_t.is_some() && !got_cmd_this_tick {
+                    self.summary.missing_command_ticks += 1;
+                }
+                got_cmd_this_tick = false;
+                self.publish_operator()?;
+                self.end_tick()?;
+            }
+        }
+        self.summary.wall_s = (monotonic_ns() - start) as f64 * 1e-9;
+        Ok(())
+    }
+
+    /// Closes the episode log (renaming it into place).
+    pub fn finish(&mut self) -> Result<(), Failure> {
+        self.summary.sim_s = self.env.time();
+        self.summary.energy_j = self.env.energy().energy_j();
+        if let Some(log) = self.log.take() {
+            log.finish()
+                .map_err(|e| fail(1)(anyhow!("closing the episode log: {e}")))?;
+        }
+        Ok(())
+    }
+
+    pub fn summary(&self) -> String {
+        self.summary.render(self.tick)
+    }
+}

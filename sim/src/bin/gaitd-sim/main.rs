@@ -1,0 +1,154 @@
+//! `gaitd-sim`: the Go1 simulator as its own process, speaking the same shared-memory messages
+//! as a hardware bridge (LowState out, LowCmd in), plus the operator command from the scenario
+//! and the simulator-truth channel for evaluation.
+//!
+//! Exit codes: 0 scenario finished or stopped by a signal, 1 runtime failure (for example no
+//! command in lockstep within the timeout), 2 bad command line, scenario or model, 3 IPC set-up
+//! failure (including a schema mismatch with a peer).
+
+mod bridge;
+mod summary;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use clap::Parser;
+use gaitd_sim::scenario::Scenario;
+
+#[derive(Parser, Debug)]
+#[command(name = "gaitd-sim", version, about = "Go1 MuJoCo simulator process")]
+pub struct Cli {
+    /// Scenario file (TOML); without one the built-in default scenario runs.
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// A Go1 MJCF with the standard names instead of the built-in model.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Advance exactly one control tick per LowCmd (deterministic, as fast as possible).
+    #[arg(long)]
+    lockstep: bool,
+    /// Real time only: LowState publish rate, Hz.
+    #[arg(long, default_value_t = 1000.0)]
+    state_rate_hz: f64,
+    /// Real time only: hold the last command this long, then damp, ms.
+    #[arg(long, default_value_t = 100.0)]
+    cmd_timeout_ms: f64,
+    /// Real time only: a command answering a state older than this is counted late, ms.
+    #[arg(long, default_value_t = 10.0)]
+    late_ms: f64,
+    /// Lockstep only: give up when no command arrives for this long, s.
+    #[arg(long, default_value_t = 30.0)]
+    lockstep_timeout_s: f64,
+    /// Override the scenario's duration, s.
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Write the episode log (CSV, see sim/README.md) here.
+    #[arg(long)]
+    log: Option<PathBuf>,
+    /// Do not publish the scenario's operator commands (another operator is in charge).
+    #[arg(long)]
+    no_operator: bool,
+    /// iceoryx2 service-name prefix (default: $GAITD_SERVICE_PREFIX or "gaitd").
+    #[arg(long)]
+    prefix: Option<String>,
+    /// Load the model and scenario, print what was loaded and exit.
+    #[arg(long)]
+    check: bool,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{:#}", e.error);
+            ExitCode::from(e.code)
+        }
+    }
+}
+
+pub struct Failure {
+    pub code: u8,
+    pub error: anyhow::Error,
+}
+
+pub fn fail(code: u8) -> impl FnOnce(anyhow::Error) -> Failure {
+    move |error| Failure { code, error }
+}
+
+fn run(cli: Cli) -> Result<(), Failure> {
+    let mut scenario = match &cli.scenario {
+        Some(p) => Scenario::from_file(p).map_err(|e| fail(2)(e.into()))?,
+        None => Scenario::default(),
+    };
+    if let Some(d) = cli.duration {
+        scenario.duration_s = d;
+        scenario.validate().map_err(|e| fail(2)(e.into()))?;
+    }
+    for (name, v) in [
+        ("--state-rate-hz", cli.state_rate_hz),
+        ("--cmd-timeout-ms", cli.cmd_timeout_ms),
+        ("--late-ms", cli.late_ms),
+        ("--lockstep-timeout-s", cli.lockstep_timeout_s),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(fail(2)(anyhow::anyhow!(
+                "{name} must be a positive number, got {v}"
+            )));
+        }
+    }
+    let params = scenario.physics_params();
+    let model = match &cli.model {
+        Some(p) => gaitd_sim::model::Go1Model::from_file(p, &params),
+        None => gaitd_sim::model::Go1Model::builtin(&params),
+    }
+    .map_err(|e| fail(2)(e.into()))?;
+    let model = Arc::new(model);
+    if cli.check {
+        println!(
+            "model {}: total mass {:.3} kg, physics dt {:.6} s ({} substeps per {:.6} s tick)",
+            cli.model
+                .as_ref()
+                .map_or("built-in go1".to_string(), |p| p.display().to_string()),
+            model.total_mass(),
+            model.physics_dt(),
+            params.substeps,
+            params.control_dt,
+        );
+        println!(
+            "scenario: {:.1} s, {} command points, {} pushes, seed {}",
+            scenario.duration_s,
+            scenario.commands.len(),
+            scenario.pushes.len(),
+            scenario.seed
+        );
+        return Ok(());
+    }
+
+    let shutdown = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&shutdown)).map_err(|e| fail(1)(e.into()))?;
+    }
+    let prefix = cli.prefix.clone().unwrap_or_else(gaitd_ipc::prefix_from_env);
+    let ipc = gaitd_ipc::Ipc::new(&prefix, "gaitd-sim").map_err(|e| fail(3)(e.into()))?;
+    let mut bridge = bridge::Bridge::new(&cli, &scenario, model, &ipc)?;
+    tracing::info!(prefix = %prefix, lockstep = cli.lockstep, duration_s = scenario.duration_s, "gaitd-sim running");
+    let result = if cli.lockstep {
+        bridge.run_lockstep(&shutdown, cli.lockstep_timeout_s)
+    } else {
+        bridge.run_realtime(&shutdown)
+    };
+    let finished = bridge.finish();
+    print!("{}", bridge.summary());
+    result?;
+    finished
+}

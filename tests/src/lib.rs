@@ -1,0 +1,228 @@
+//! Helpers for end-to-end tests that start the real `gaitd-sim` and `gaitd` processes: unique
+//! service prefixes per test, children that are always killed and reaped, CSV reading.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+/// The directory holding the workspace's binaries (next to this test executable's deps/).
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("current exe");
+    let deps = exe.parent().expect("deps dir");
+    let dir = if deps.ends_with("deps") {
+        deps.parent().unwrap()
+    } else {
+        deps
+    };
+    dir.to_path_buf()
+}
+
+/// Path of a workspace binary; panics with the fix if it was not built.
+pub fn bin(name: &str) -> PathBuf {
+    let p = bin_dir().join(name);
+    assert!(
+        p.exists(),
+        "{} is missing: build the binaries first (`make test` runs `cargo build --workspace --bins`)",
+        p.display()
+    );
+    p
+}
+
+/// A service prefix no other test (or test run) shares.
+pub fn unique_prefix(test: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    format!("gaitd-e2e-{}-{nanos:x}-{test}", std::process::id())
+}
+
+/// The workspace root (for scenario files).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
+}
+
+/// A child process that is killed and reaped when dropped, so a failing test leaves nothing
+/// running (an unreaped child keeps its iceoryx2 node looking alive).
+pub struct Proc {
+    name: String,
+    child: Option<Child>,
+}
+
+impl Proc {
+    pub fn spawn(name: &str, args: &[&str]) -> Proc {
+        let child = Command::new(bin(name))
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+        Proc {
+            name: name.to_string(),
+            child: Some(child),
+        }
+    }
+
+    pub fn pid(&self) -> i32 {
+        self.child.as_ref().map(|c| c.id() as i32).unwrap_or(0)
+    }
+
+    /// Sends a signal (SIGTERM, SIGINT, SIGKILL…).
+    pub fn signal(&self, sig: i32) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(self.pid(), sig) };
+    }
+
+    /// Waits up to `timeout`; returns the exit status and the captured stdout and stderr.
+    pub fn wait(mut self, timeout: Duration) -> Output {
+        let mut child = self.child.take().unwrap();
+        let start = Instant::now();
+        let status = loop {
+            if let Some(s) = child.try_wait().expect("try_wait") {
+                break Some(s);
+            }
+            if start.elapsed() > timeout {
+                let _ = child.kill();
+                let _ = child.wait();
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let mut stdout = String::new();
+        let mut stderr = String::new();
+        if let Some(mut o) = child.stdout.take() {
+            let _ = o.read_to_string(&mut stdout);
+        }
+        if let Some(mut e) = child.stderr.take() {
+            let _ = e.read_to_string(&mut stderr);
+        }
+        Output {
+            name: self.name.clone(),
+            status,
+            stdout,
+            stderr,
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+#[derive(Debug)]
+pub struct Output {
+    pub name: String,
+    /// None when it had to be killed after the timeout.
+    pub status: Option<ExitStatus>,
+    pub stdout: String,
+    pub stderr: String,
+}
+
+impl Output {
+    /// Panics with everything the process printed unless it exited 0.
+    pub fn assert_success(&self) -> &Self {
+        assert!(
+            self.status.is_some_and(|s| s.success()),
+            "{} ended with {:?}\n--- stdout\n{}\n--- stderr\n{}",
+            self.name,
+            self.status,
+            self.stdout,
+            self.stderr
+        );
+        self
+    }
+}
+
+/// A parsed CSV episode log: header and numeric rows.
+pub struct Csv {
+    pub header: Vec<String>,
+    pub rows: Vec<Vec<f64>>,
+}
+
+impl Csv {
+    pub fn read(path: &Path) -> Csv {
+        let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let mut lines = text.lines();
+        let header: Vec<String> = lines
+            .next()
+            .expect("header")
+            .split(',')
+            .map(str::to_string)
+            .collect();
+        let rows = lines
+            .map(|l| {
+                l.split(',')
+                    .map(|v| v.parse::<f64>().unwrap_or(f64::NAN))
+                    .collect()
+            })
+            .collect();
+        Csv { header, rows }
+    }
+
+    pub fn column(&self, name: &str) -> Vec<f64> {
+        let i = self
+            .header
+            .iter()
+            .position(|h| h == name)
+            .unwrap_or_else(|| panic!("no column {name} in {:?}", self.header));
+        self.rows.iter().map(|r| r[i]).collect()
+    }
+}
+
+/// A minimal MJCF with the standard Go1 names (and an actuator the simulator must ignore),
+/// written by the tests themselves so `--model` is exercised on a file that is not ours.
+pub fn minimal_go1_mjcf() -> String {
+    let mut legs = String::new();
+    for (name, x, y) in [
+        ("FR", 0.1881, -0.04675),
+        ("FL", 0.1881, 0.04675),
+        ("RR", -0.1881, -0.04675),
+        ("RL", -0.1881, 0.04675),
+    ] {
+        let ty = if y < 0.0 { -0.08 } else { 0.08 };
+        legs += &format!(
+            r#"
+      <body name="{name}_hip" pos="{x} {y} 0">
+        <inertial pos="0 0 0" mass="0.68" diaginertia="0.0005 0.0005 0.0005"/>
+        <joint name="{name}_hip_joint" axis="1 0 0" range="-0.863 0.863" damping="1"/>
+        <body name="{name}_thigh" pos="0 {ty} 0">
+          <inertial pos="0 0 -0.03" mass="1.0" diaginertia="0.005 0.005 0.001"/>
+          <joint name="{name}_thigh_joint" axis="0 1 0" range="-0.686 4.501" damping="1"/>
+          <geom type="capsule" fromto="0 0 0 0 0 -0.2" size="0.015"/>
+          <body name="{name}_calf" pos="0 0 -0.213">
+            <inertial pos="0 0 -0.1" mass="0.2" diaginertia="0.001 0.001 0.0001"/>
+            <joint name="{name}_calf_joint" axis="0 1 0" range="-2.818 -0.888" damping="1"/>
+            <geom type="capsule" fromto="0 0 0 0 0 -0.19" size="0.01"/>
+            <geom name="{name}" type="sphere" size="0.02" pos="0 0 -0.213"/>
+          </body>
+        </body>
+      </body>"#
+        );
+    }
+    format!(
+        r#"<mujoco model="minimal-go1">
+  <worldbody>
+    <geom name="floor" type="plane" size="5 5 0.1"/>
+    <body name="trunk" pos="0 0 0.3">
+      <freejoint name="root"/>
+      <inertial pos="0 0 0" mass="5.2" diaginertia="0.017 0.063 0.072"/>
+      <geom type="box" size="0.188 0.047 0.057"/>{legs}
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="should_be_ignored" joint="FR_calf_joint" kp="500"/>
+  </actuator>
+</mujoco>
+"#
+    )
+}
