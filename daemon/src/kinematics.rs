@@ -13,25 +13,53 @@ pub const fn side(leg: usize) -> f32 {
     }
 }
 
+/// The trigonometry both the position and the Jacobian need.
+struct Leg {
+    s0: f32,
+    c0: f32,
+    s12: f32,
+    c12: f32,
+    /// Lateral thigh offset.
+    y0: f32,
+    /// Foot x and z in the abduction-rotated frame.
+    a: f32,
+    c: f32,
+}
+
+impl Leg {
+    fn new(leg: usize, q: [f32; 3]) -> Leg {
+        let (s0, c0) = q[0].sin_cos();
+        let (s1, c1) = q[1].sin_cos();
+        let (s12, c12) = (q[1] + q[2]).sin_cos();
+        Leg {
+            s0,
+            c0,
+            s12,
+            c12,
+            y0: side(leg) * THIGH_OFFSET,
+            a: -THIGH_LENGTH * s1 - CALF_LENGTH * s12,
+            c: -THIGH_LENGTH * c1 - CALF_LENGTH * c12,
+        }
+    }
+}
+
 /// Foot centre relative to the hip joint for joint angles `q` = (hip, thigh, calf).
 pub fn foot_position(leg: usize, q: [f32; 3]) -> Vec3 {
-    let (s0, c0) = q[0].sin_cos();
-    let (s1, c1) = q[1].sin_cos();
-    let (s12, c12) = (q[1] + q[2]).sin_cos();
-    let y0 = side(leg) * THIGH_OFFSET;
-    let a = -THIGH_LENGTH * s1 - CALF_LENGTH * s12;
-    let c = -THIGH_LENGTH * c1 - CALF_LENGTH * c12;
+    let Leg { s0, c0, y0, a, c, .. } = Leg::new(leg, q);
     Vec3::new(a, y0 * c0 - c * s0, y0 * s0 + c * c0)
 }
 
 /// ∂(foot position)/∂q; column j is the derivative by joint j.
 pub fn foot_jacobian(leg: usize, q: [f32; 3]) -> Mat3 {
-    let (s0, c0) = q[0].sin_cos();
-    let (s1, c1) = q[1].sin_cos();
-    let (s12, c12) = (q[1] + q[2]).sin_cos();
-    let y0 = side(leg) * THIGH_OFFSET;
-    let a = -THIGH_LENGTH * s1 - CALF_LENGTH * s12;
-    let c = -THIGH_LENGTH * c1 - CALF_LENGTH * c12;
+    let Leg {
+        s0,
+        c0,
+        s12,
+        c12,
+        y0,
+        a,
+        c,
+    } = Leg::new(leg, q);
     Mat3::from_cols(
         Vec3::new(0.0, -y0 * s0 - c * c0, y0 * c0 - c * s0),
         Vec3::new(c, a * s0, -a * c0),

@@ -3,7 +3,7 @@
 
 use std::fmt::Write as _;
 
-use gaitd_schema::{RejectReason, NUM_REJECT_REASONS};
+use gaitd_schema::{RejectCounts, RejectReason, NUM_REJECT_REASONS};
 use hdrhistogram::Histogram;
 
 const MAX_NS: u64 = 10_000_000_000;
@@ -93,20 +93,7 @@ impl LoopStats {
                 h.len()
             );
         }
-        let rejected: Vec<String> = RejectReason::ALL
-            .iter()
-            .filter(|r| self.rejects[**r as usize] > 0)
-            .map(|r| format!("{} {}", r.name(), self.rejects[*r as usize]))
-            .collect();
-        let _ = writeln!(
-            s,
-            "  rejected messages: {}",
-            if rejected.is_empty() {
-                "none".into()
-            } else {
-                rejected.join(", ")
-            }
-        );
+        let _ = writeln!(s, "  rejected messages: {}", RejectCounts(&self.rejects));
         s
     }
 }

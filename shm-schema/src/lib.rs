@@ -18,7 +18,7 @@ pub mod validate;
 
 pub use layout::{Field, SCHEMA_LAYOUT_HASH};
 pub use messages::*;
-pub use validate::{Reject, RejectReason, SeqTracker, Validate};
+pub use validate::{Reject, RejectCounts, RejectReason, SeqTracker, Validate};
 
 /// Bumped whenever a message changes meaning or layout.
 pub const SCHEMA_VERSION: u32 = 1;

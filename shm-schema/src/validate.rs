@@ -45,6 +45,26 @@ impl RejectReason {
     }
 }
 
+/// Per-reason reject counters, displayed as "non_finite 2, stale_sequence 1" (or "none").
+pub struct RejectCounts<'a, T>(pub &'a [T; NUM_REJECT_REASONS]);
+
+impl<T: Copy + Into<u64>> core::fmt::Display for RejectCounts<'_, T> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let mut first = true;
+        for r in RejectReason::ALL {
+            let n: u64 = self.0[r as usize].into();
+            if n > 0 {
+                write!(f, "{}{} {n}", if first { "" } else { ", " }, r.name())?;
+                first = false;
+            }
+        }
+        if first {
+            write!(f, "none")?;
+        }
+        Ok(())
+    }
+}
+
 /// A rejected message, with what was wrong.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Reject {
@@ -564,6 +584,17 @@ mod tests {
         h.seq = 0;
         assert_eq!(t.check(&h), Ok(SeqEvent::NewSession));
         assert_eq!(t.last(), Some((2, 0)));
+    }
+
+    #[test]
+    fn reject_counts_display_only_what_happened() {
+        extern crate std;
+        use std::string::ToString;
+        let mut c = [0u32; NUM_REJECT_REASONS];
+        assert_eq!(RejectCounts(&c).to_string(), "none");
+        c[RejectReason::NonFinite as usize] = 2;
+        c[RejectReason::StaleSequence as usize] = 1;
+        assert_eq!(RejectCounts(&c).to_string(), "non_finite 2, stale_sequence 1");
     }
 
     #[test]

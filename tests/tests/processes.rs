@@ -166,3 +166,179 @@ fn bad_command_lines_and_configs_are_clear_errors() {
     assert!(out.stderr.contains("rate_hz"), "{}", out.stderr);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Acts as a hostile robot towards a real daemon: every kind of bad LowState is rejected,
+/// counted under its own reason in telemetry, and the daemon keeps serving good states.
+#[test]
+fn the_daemon_rejects_and_counts_hostile_states_and_keeps_running() {
+    use gaitd_ipc::{Ipc, Topic, Wake};
+    use gaitd_schema::{LowCmd, LowState, Message, RejectReason, Telemetry, SCHEMA_VERSION};
+
+    let prefix = unique_prefix("hostile");
+    let ipc = Ipc::new(&prefix, "fake-robot").unwrap();
+    let state_pub = ipc.publisher::<LowState>(Topic::LowState, 77).unwrap();
+    let state_ready = ipc.notifier(Wake::State).unwrap();
+    let cmd_sub = ipc.subscriber::<LowCmd>(Topic::LowCmd).unwrap();
+    let telemetry_sub = ipc.subscriber::<Telemetry>(Topic::Telemetry).unwrap();
+    let daemon = Proc::spawn("gaitd", &["--lockstep", "--prefix", &prefix]);
+
+    let good = |seq: u64| {
+        let mut s = LowState::empty(77);
+        s.header.seq = seq;
+        s.header.stamp_ns = gaitd_ipc::monotonic_ns();
+        for l in 0..4 {
+            s.q[3 * l..3 * l + 3].copy_from_slice(&[0.0, 1.2, -2.7]);
+        }
+        s.temperature_c = [30.0; 12];
+        s.imu_accel = [0.0, 0.0, 9.81];
+        s
+    };
+    // Sends one state and waits until the daemon has had time to take it.
+    let send = |s: &LowState| {
+        state_pub.send_raw(s).unwrap();
+        state_ready.notify().unwrap();
+        std::thread::sleep(Duration::from_millis(150));
+    };
+    // The daemon answers a good state with a command for it.
+    let answered = |seq: u64| {
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while std::time::Instant::now() < deadline {
+            while let Some(c) = cmd_sub.try_recv().unwrap() {
+                if c.state_seq == seq {
+                    return true;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        false
+    };
+
+    // The daemon may still be starting: repeat the first good state under new numbers.
+    let mut seq = 1;
+    loop {
+        send(&good(seq));
+        if answered(seq) {
+            break;
+        }
+        seq += 1;
+        assert!(seq < 50, "the daemon never answered");
+    }
+    let mut nan = good(seq + 1);
+    nan.dq[3] = f32::NAN;
+    send(&nan);
+    let mut inf = good(seq + 1);
+    inf.imu_gyro[0] = f32::INFINITY;
+    send(&inf);
+    let mut far = good(seq + 1);
+    far.q[2] = 1.0; // a calf cannot bend forwards
+    send(&far);
+    let mut version = good(seq + 1);
+    version.header.schema_version = SCHEMA_VERSION + 1;
+    send(&version);
+    send(&good(seq)); // repeated
+    send(&good(seq - 1)); // stale (seq ≥ 1 here, so seq − 1 may be 0: still older)
+    send(&good(seq + 1));
+    assert!(
+        answered(seq + 1),
+        "the daemon stopped answering after the hostile states"
+    );
+
+    let mut last = None;
+    while let Some(t) = telemetry_sub.try_recv().unwrap() {
+        last = Some(t);
+    }
+    let t = last.expect("telemetry");
+    let count = |r: RejectReason| t.rejects[r as usize];
+    assert_eq!(count(RejectReason::NonFinite), 2, "{:?}", t.rejects);
+    assert_eq!(count(RejectReason::OutOfRange), 1, "{:?}", t.rejects);
+    assert_eq!(count(RejectReason::VersionMismatch), 1, "{:?}", t.rejects);
+    assert_eq!(count(RejectReason::RepeatedSequence), 1, "{:?}", t.rejects);
+    assert_eq!(count(RejectReason::StaleSequence), 1, "{:?}", t.rejects);
+    assert_eq!(t.header.kind, Telemetry::KIND as u32);
+
+    daemon.signal(libc::SIGTERM);
+    let out = daemon.wait(Duration::from_secs(10));
+    out.assert_success();
+    assert!(out.stdout.contains("non_finite 2"), "{}", out.stdout);
+}
+
+/// Runs both in real time, stops the daemon with `signal` after `after_s`, lets the simulator
+/// run on, and returns (simulator stdout, daemon output, log).
+fn realtime_then_stop_daemon(test: &str, signal: i32, after_s: f64) -> (String, gaitd_e2e::Output, Csv) {
+    let dir = std::env::temp_dir().join(unique_prefix(test));
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("episode.csv");
+    let prefix = unique_prefix(test);
+    let log_s = log.display().to_string();
+    let daemon = Proc::spawn("gaitd", &["--prefix", &prefix]);
+    let sim = Proc::spawn(
+        "gaitd-sim",
+        &[
+            "--prefix",
+            &prefix,
+            "--scenario",
+            &stand_scenario(),
+            "--duration",
+            "4.5",
+            "--log",
+            &log_s,
+        ],
+    );
+    std::thread::sleep(Duration::from_secs_f64(after_s));
+    daemon.signal(signal);
+    let d = daemon.wait(Duration::from_secs(10));
+    let out = sim.wait(Duration::from_secs(60));
+    out.assert_success();
+    let csv = Csv::read(&log);
+    std::fs::remove_dir_all(&dir).ok();
+    (out.stdout, d, csv)
+}
+
+#[test]
+fn a_terminated_daemon_sends_damping_before_it_exits() {
+    let (sim, daemon, csv) = realtime_then_stop_daemon("sigterm", libc::SIGTERM, 3.0);
+    daemon.assert_success();
+    // The last command the simulator received: every joint in damping mode.
+    let last = csv.rows.len() - 1;
+    for j in ["FR_hip", "FL_thigh", "RR_calf", "RL_calf"] {
+        let mode = csv.column(&format!("cmd_mode_{j}"))[last];
+        assert_eq!(mode, gaitd_schema::motor_mode::DAMPING as f64, "{j}: {sim}");
+    }
+    // Before the signal the robot stood under servo commands.
+    let servo_rows = csv
+        .column("cmd_mode_FR_calf")
+        .iter()
+        .filter(|m| **m == 10.0)
+        .count();
+    assert!(servo_rows > 500, "only {servo_rows} servo ticks");
+}
+
+#[test]
+fn a_killed_daemon_makes_the_simulator_hold_then_damp() {
+    let (sim, daemon, csv) = realtime_then_stop_daemon("sigkill", libc::SIGKILL, 3.0);
+    assert!(
+        daemon.status.is_some_and(|s| !s.success()),
+        "SIGKILL must end the daemon"
+    );
+    // Its last command was a servo command; the simulator held it, then timed out to damping.
+    let last = csv.rows.len() - 1;
+    assert_eq!(
+        csv.column("cmd_mode_FR_calf")[last],
+        gaitd_schema::motor_mode::SERVO as f64
+    );
+    assert!(sim.contains("damping timeouts 1"), "{sim}");
+    // Damped, the robot sinks: the trunk ends lower than it stood.
+    let z = csv.column(TRUNK_Z);
+    let t = csv.column("sim_time_s");
+    let stood = z
+        .iter()
+        .zip(&t)
+        .filter(|(_, t)| **t > 2.0 && **t < 2.9)
+        .map(|(z, _)| *z)
+        .fold(0.0, f64::max);
+    assert!(
+        *z.last().unwrap() < stood - 0.02,
+        "trunk {} vs stood {stood}",
+        z.last().unwrap()
+    );
+}

@@ -234,7 +234,7 @@ impl Bridge {
             if let Some(t) = last_cmd_t {
                 if !damped && self.env.time() - t > self.cmd_timeout_s {
                     // The controller went quiet: hold was tried, now make the robot safe.
-                    self.env.set_damping(3.0);
+                    self.env.set_damping(gaitd_sim::DEFAULT_DAMPING_KD);
                     damped = true;
                     self.summary.damping_timeouts += 1;
                 }

@@ -2,7 +2,7 @@
 
 use std::fmt::Write as _;
 
-use gaitd_schema::{RejectReason, SimTruth, NUM_REJECT_REASONS};
+use gaitd_schema::{RejectCounts, SimTruth, NUM_REJECT_REASONS};
 
 /// Window over which the trunk height is summarised, s.
 pub const HEIGHT_WINDOW_S: f64 = 5.0;
@@ -71,20 +71,11 @@ impl Summary {
             "  sim time {:.3} s  ticks {ticks}  wall {:.3} s  ({speed:.2}x real time)",
             self.sim_s, self.wall_s
         );
-        let rejected: Vec<String> = RejectReason::ALL
-            .iter()
-            .filter(|r| self.rejects[**r as usize] > 0)
-            .map(|r| format!("{} {}", r.name(), self.rejects[*r as usize]))
-            .collect();
         let _ = writeln!(
             s,
             "  commands {}  rejected: {}",
             self.commands,
-            if rejected.is_empty() {
-                "none".to_string()
-            } else {
-                rejected.join(", ")
-            }
+            RejectCounts(&self.rejects)
         );
         if !self.lockstep {
             let _ = writeln!(
