@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use gaitd_e2e::{minimal_go1_mjcf, unique_prefix, Csv, Proc};
+use gaitd_e2e::{minimal_go1_mjcf, unique_prefix, Csv, Output, Proc};
 
 /// Episode-log column of the trunk height (see sim/README.md).
 const TRUNK_Z: &str = "truth_base_pos_z";
@@ -97,35 +97,13 @@ fn lockstep_runs_are_bit_identical() {
 
 #[test]
 fn the_daemon_stands_the_robot_up_in_real_time() {
-    let dir = std::env::temp_dir().join(unique_prefix("stand-rt"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let log = dir.join("episode.csv");
-    let prefix = unique_prefix("stand-rt");
-    let log_s = log.display().to_string();
-    let daemon = Proc::spawn("gaitd", &["--prefix", &prefix]);
-    let sim = Proc::spawn(
-        "gaitd-sim",
-        &[
-            "--prefix",
-            &prefix,
-            "--scenario",
-            &stand_scenario(),
-            "--duration",
-            "5",
-            "--log",
-            &log_s,
-        ],
-    );
-    let out = sim.wait(Duration::from_secs(60));
-    daemon.signal(libc::SIGINT);
-    let d = daemon.wait(Duration::from_secs(10));
-    out.assert_success();
-    d.assert_success();
-    assert!(d.stdout.contains("gaitd loop summary"), "{}", d.stdout);
-    assert!(out.stdout.contains("fallen no"), "{}", out.stdout);
+    let (sim, daemon, csv) = realtime_run("stand-rt", 5.0, None);
+    sim.assert_success();
+    daemon.assert_success();
+    assert!(daemon.stdout.contains("gaitd loop summary"), "{}", daemon.stdout);
+    assert!(sim.stdout.contains("fallen no"), "{}", sim.stdout);
     // Real time on a shared machine: a looser band than lockstep, still a standing robot.
-    assert_stands(&Csv::read(&log), 2.0, 0.02);
-    std::fs::remove_dir_all(&dir).ok();
+    assert_stands(&csv, 2.0, 0.02);
 }
 
 #[test]
@@ -262,14 +240,15 @@ fn the_daemon_rejects_and_counts_hostile_states_and_keeps_running() {
     assert!(out.stdout.contains("non_finite 2"), "{}", out.stdout);
 }
 
-/// Runs both in real time, stops the daemon with `signal` after `after_s`, lets the simulator
-/// run on, and returns (simulator stdout, daemon output, log).
-fn realtime_then_stop_daemon(test: &str, signal: i32, after_s: f64) -> (String, gaitd_e2e::Output, Csv) {
+/// Runs both in real time for `duration` s. With `stop = Some((signal, after_s))` the daemon
+/// gets `signal` after `after_s` while the simulator runs on; otherwise SIGINT once the
+/// simulator finished. Returns both outputs and the episode log.
+fn realtime_run(test: &str, duration: f64, stop: Option<(i32, f64)>) -> (Output, Output, Csv) {
     let dir = std::env::temp_dir().join(unique_prefix(test));
     std::fs::create_dir_all(&dir).unwrap();
     let log = dir.join("episode.csv");
     let prefix = unique_prefix(test);
-    let log_s = log.display().to_string();
+    let (log_s, duration) = (log.display().to_string(), duration.to_string());
     let daemon = Proc::spawn("gaitd", &["--prefix", &prefix]);
     let sim = Proc::spawn(
         "gaitd-sim",
@@ -279,24 +258,34 @@ fn realtime_then_stop_daemon(test: &str, signal: i32, after_s: f64) -> (String, 
             "--scenario",
             &stand_scenario(),
             "--duration",
-            "4.5",
+            &duration,
             "--log",
             &log_s,
         ],
     );
-    std::thread::sleep(Duration::from_secs_f64(after_s));
-    daemon.signal(signal);
-    let d = daemon.wait(Duration::from_secs(10));
-    let out = sim.wait(Duration::from_secs(60));
-    out.assert_success();
+    let (sim, daemon) = match stop {
+        Some((signal, after_s)) => {
+            std::thread::sleep(Duration::from_secs_f64(after_s));
+            daemon.signal(signal);
+            let d = daemon.wait(Duration::from_secs(10));
+            (sim.wait(Duration::from_secs(60)), d)
+        }
+        None => {
+            let out = sim.wait(Duration::from_secs(60));
+            daemon.signal(libc::SIGINT);
+            (out, daemon.wait(Duration::from_secs(10)))
+        }
+    };
+    sim.assert_success();
     let csv = Csv::read(&log);
     std::fs::remove_dir_all(&dir).ok();
-    (out.stdout, d, csv)
+    (sim, daemon, csv)
 }
 
 #[test]
 fn a_terminated_daemon_sends_damping_before_it_exits() {
-    let (sim, daemon, csv) = realtime_then_stop_daemon("sigterm", libc::SIGTERM, 3.0);
+    let (sim, daemon, csv) = realtime_run("sigterm", 4.5, Some((libc::SIGTERM, 3.0)));
+    let sim = sim.stdout;
     daemon.assert_success();
     // The last command the simulator received: every joint in damping mode.
     let last = csv.rows.len() - 1;
@@ -315,7 +304,8 @@ fn a_terminated_daemon_sends_damping_before_it_exits() {
 
 #[test]
 fn a_killed_daemon_makes_the_simulator_hold_then_damp() {
-    let (sim, daemon, csv) = realtime_then_stop_daemon("sigkill", libc::SIGKILL, 3.0);
+    let (sim, daemon, csv) = realtime_run("sigkill", 4.5, Some((libc::SIGKILL, 3.0)));
+    let sim = sim.stdout;
     assert!(
         daemon.status.is_some_and(|s| !s.success()),
         "SIGKILL must end the daemon"
