@@ -204,6 +204,14 @@ mod tests {
     }
 
     #[test]
+    fn the_example_file_is_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("gaitd.example.toml");
+        let c = Config::from_file(&path).unwrap();
+        let d = Config::default();
+        assert_eq!(format!("{c:?}"), format!("{d:?}"));
+    }
+
+    #[test]
     fn fields_parse() {
         let c = Config::from_toml("clocking = \"lockstep\"\n[stand]\nheight_m = 0.26\n").unwrap();
         assert_eq!(c.clocking, Clocking::Lockstep);

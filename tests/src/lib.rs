@@ -6,6 +6,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
+/// Serialises the tests that start processes: real-time runs on a 2-core machine must not
+/// compete with each other (or with a lockstep run going flat out) for the CPU.
+pub fn exclusive() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// The directory holding the workspace's binaries (next to this test executable's deps/).
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("current exe");

@@ -65,6 +65,7 @@ fn assert_stands(csv: &Csv, last_s: f64, tol: f64) {
 
 #[test]
 fn the_daemon_stands_the_robot_up_in_lockstep() {
+    let _serial = gaitd_e2e::exclusive();
     let dir = std::env::temp_dir().join(unique_prefix("stand-lockstep"));
     std::fs::create_dir_all(&dir).unwrap();
     let log = dir.join("episode.csv");
@@ -83,6 +84,7 @@ fn the_daemon_stands_the_robot_up_in_lockstep() {
 
 #[test]
 fn lockstep_runs_are_bit_identical() {
+    let _serial = gaitd_e2e::exclusive();
     let dir = std::env::temp_dir().join(unique_prefix("determinism"));
     std::fs::create_dir_all(&dir).unwrap();
     let a = dir.join("a.csv");
@@ -97,6 +99,7 @@ fn lockstep_runs_are_bit_identical() {
 
 #[test]
 fn the_daemon_stands_the_robot_up_in_real_time() {
+    let _serial = gaitd_e2e::exclusive();
     let (sim, daemon, csv) = realtime_run("stand-rt", 5.0, None);
     sim.assert_success();
     daemon.assert_success();
@@ -127,6 +130,7 @@ fn the_simulator_loads_a_foreign_go1_model_with_model_flag() {
 
 #[test]
 fn bad_command_lines_and_configs_are_clear_errors() {
+    let _serial = gaitd_e2e::exclusive();
     let out = Proc::spawn(
         "gaitd-sim",
         &["--scenario", "/nonexistent/scenario.toml", "--check"],
@@ -151,6 +155,7 @@ fn bad_command_lines_and_configs_are_clear_errors() {
 fn the_daemon_rejects_and_counts_hostile_states_and_keeps_running() {
     use gaitd_ipc::{Ipc, Topic, Wake};
     use gaitd_schema::{LowCmd, LowState, Message, RejectReason, Telemetry, SCHEMA_VERSION};
+    let _serial = gaitd_e2e::exclusive();
 
     let prefix = unique_prefix("hostile");
     let ipc = Ipc::new(&prefix, "fake-robot").unwrap();
@@ -284,6 +289,7 @@ fn realtime_run(test: &str, duration: f64, stop: Option<(i32, f64)>) -> (Output,
 
 #[test]
 fn a_terminated_daemon_sends_damping_before_it_exits() {
+    let _serial = gaitd_e2e::exclusive();
     let (sim, daemon, csv) = realtime_run("sigterm", 4.5, Some((libc::SIGTERM, 3.0)));
     let sim = sim.stdout;
     daemon.assert_success();
@@ -304,6 +310,7 @@ fn a_terminated_daemon_sends_damping_before_it_exits() {
 
 #[test]
 fn a_killed_daemon_makes_the_simulator_hold_then_damp() {
+    let _serial = gaitd_e2e::exclusive();
     let (sim, daemon, csv) = realtime_run("sigkill", 4.5, Some((libc::SIGKILL, 3.0)));
     let sim = sim.stdout;
     assert!(
