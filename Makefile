@@ -23,6 +23,7 @@ demo: build
 test: setup
 	$(CARGO) fmt --all --check
 	$(CARGO) build --workspace --bins
+	$(CARGO) build -p gaitd-schema --no-default-features
 	$(CARGO) test --workspace
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
 

@@ -339,3 +339,38 @@ fn a_killed_daemon_makes_the_simulator_hold_then_damp() {
         z.last().unwrap()
     );
 }
+
+/// A service created by a process of another schema: the daemon refuses to start (exit 3) and
+/// says why, instead of reading foreign bytes.
+#[test]
+fn the_daemon_refuses_a_peer_of_another_schema_at_start_up() {
+    use gaitd_ipc::iceoryx2::prelude::*;
+    use gaitd_ipc::iceoryx2::service::attribute::AttributeSpecifier;
+    let _serial = gaitd_e2e::exclusive();
+    let prefix = unique_prefix("schema");
+    set_log_level(LogLevel::Error);
+    let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+    let name = ServiceName::new(&format!("{prefix}/low_state")).unwrap();
+    let old_schema = AttributeSpecifier::new()
+        .define(
+            &"gaitd.schema_version".try_into().unwrap(),
+            &"0".try_into().unwrap(),
+        )
+        .unwrap()
+        .define(
+            &"gaitd.layout_hash".try_into().unwrap(),
+            &"00000000deadbeef".try_into().unwrap(),
+        )
+        .unwrap();
+    let _service = node
+        .service_builder(&name)
+        .publish_subscribe::<gaitd_schema::LowState>()
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .enable_safe_overflow(true)
+        .create_with_attributes(&old_schema)
+        .unwrap();
+    let out = Proc::spawn("gaitd", &["--prefix", &prefix]).wait(Duration::from_secs(20));
+    assert_eq!(out.status.and_then(|s| s.code()), Some(3), "{out:?}");
+    assert!(out.stderr.contains("another schema"), "{}", out.stderr);
+}
