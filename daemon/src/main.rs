@@ -14,7 +14,13 @@ use gaitd::config::{Clocking, Config};
 use gaitd::control_loop::{ControlLoop, RunLimits};
 
 #[derive(Parser, Debug)]
-#[command(name = "gaitd", version, about = "Real-time Go1 control daemon")]
+#[command(
+    name = "gaitd",
+    version,
+    about = "Real-time Go1 control daemon",
+    after_help = "Exit codes: 0 clean stop (signal or run limit), 1 runtime failure, 2 bad command line or \
+                  config, 3 shared-memory set-up failure (a schema mismatch with a peer included)."
+)]
 struct Cli {
     /// Config file (TOML); defaults apply to every missing field.
     #[arg(long)]

@@ -18,7 +18,14 @@ use clap::Parser;
 use gaitd_sim::scenario::Scenario;
 
 #[derive(Parser, Debug)]
-#[command(name = "gaitd-sim", version, about = "Go1 MuJoCo simulator process")]
+#[command(
+    name = "gaitd-sim",
+    version,
+    about = "Go1 MuJoCo simulator process",
+    after_help = "Exit codes: 0 scenario finished or stopped by SIGINT/SIGTERM, 1 runtime failure, 2 bad \
+                  command line, scenario or model, 3 shared-memory set-up failure (a schema mismatch \
+                  with a peer included)."
+)]
 pub struct Cli {
     /// Scenario file (TOML); without one the built-in default scenario runs.
     #[arg(long)]
