@@ -374,3 +374,40 @@ fn the_daemon_refuses_a_peer_of_another_schema_at_start_up() {
     assert_eq!(out.status.and_then(|s| s.code()), Some(3), "{out:?}");
     assert!(out.stderr.contains("another schema"), "{}", out.stderr);
 }
+
+/// The simulator stops and a new one starts (a new session, sequence numbers from 1 again):
+/// the daemon keeps running, damps while there is no state, and stands the new robot up.
+#[test]
+fn the_daemon_survives_a_simulator_restart_and_stands_the_new_robot() {
+    let _serial = gaitd_e2e::exclusive();
+    let dir = std::env::temp_dir().join(unique_prefix("restart"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("second.csv");
+    let prefix = unique_prefix("restart");
+    let daemon = Proc::spawn("gaitd", &["--prefix", &prefix]);
+    let scenario = stand_scenario();
+    let run = |duration: &str, log: Option<&str>| {
+        let mut args = vec![
+            "--prefix",
+            &prefix,
+            "--scenario",
+            &scenario,
+            "--duration",
+            duration,
+        ];
+        if let Some(l) = log {
+            args.extend(["--log", l]);
+        }
+        Proc::spawn("gaitd-sim", &args).wait(Duration::from_secs(60))
+    };
+    run("2", None).assert_success();
+    std::thread::sleep(Duration::from_millis(300));
+    let log_s = log.display().to_string();
+    run("4", Some(&log_s)).assert_success();
+    daemon.signal(libc::SIGTERM);
+    let d = daemon.wait(Duration::from_secs(10));
+    d.assert_success();
+    assert!(d.stdout.contains("peer restarts 1"), "{}", d.stdout);
+    assert_stands(&Csv::read(&log), 1.5, 0.02);
+    std::fs::remove_dir_all(&dir).ok();
+}
