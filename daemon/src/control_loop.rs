@@ -12,7 +12,7 @@ use gaitd_schema::{operator_mode, LowCmd, LowState, Message, OperatorCmd, SeqTra
 use crate::config::{Clocking, Config};
 use crate::controller::{damping, StandController, TickInput};
 use crate::stats::LoopStats;
-use crate::timer::{monotonic_ns, Schedule};
+use crate::timer::{delta_ns, monotonic_ns, Schedule};
 
 /// Limits on how long the loop runs (for demos and tests); `None` runs until a signal.
 #[derive(Debug, Clone, Copy, Default)]
@@ -198,14 +198,15 @@ impl ControlLoop {
         t.deadline_ns = deadline_ns;
         t.state_seq = ws.cmd.state_seq;
         t.wake_latency_ns = if deadline_ns > 0 {
-            woke_ns as i64 - deadline_ns as i64
+            delta_ns(woke_ns, deadline_ns)
         } else {
             0
         };
-        t.period_ns = woke_ns as i64 - ws.prev_wake_ns as i64;
-        t.compute_ns = sent_ns as i64 - woke_ns as i64;
+        t.period_ns = delta_ns(woke_ns, ws.prev_wake_ns);
+        t.compute_ns = delta_ns(sent_ns, woke_ns);
+        // The stamp comes from the peer: any value must be safe here.
         t.state_to_cmd_ns = if ws.have_state {
-            sent_ns as i64 - ws.state.header.stamp_ns as i64
+            delta_ns(sent_ns, ws.state.header.stamp_ns)
         } else {
             0
         };

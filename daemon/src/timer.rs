@@ -3,6 +3,11 @@
 
 pub use gaitd_ipc::{monotonic_ns, sleep_until};
 
+/// `later − earlier` in ns, saturated into i64 (never overflows, whatever the inputs).
+pub fn delta_ns(later: u64, earlier: u64) -> i64 {
+    (later as i128 - earlier as i128).clamp(i64::MIN as i128, i64::MAX as i128) as i64
+}
+
 /// The periodic schedule: deadline k = start + k·period.
 #[derive(Debug, Clone, Copy)]
 pub struct Schedule {
@@ -91,6 +96,14 @@ mod tests {
         assert_eq!(w.skipped, 3);
         assert_eq!(w.deadline_ns, 1300);
         assert_eq!(s.observe(1400).deadline_ns, 1400);
+    }
+
+    #[test]
+    fn deltas_saturate() {
+        assert_eq!(delta_ns(10, 3), 7);
+        assert_eq!(delta_ns(3, 10), -7);
+        assert_eq!(delta_ns(5, u64::MAX), i64::MIN);
+        assert_eq!(delta_ns(u64::MAX, 0), i64::MAX);
     }
 
     #[test]

@@ -169,7 +169,7 @@ fn run() -> Result<bool> {
     let mean = window.iter().sum::<f64>() / window.len().max(1) as f64;
     let ticks = telemetry.len();
     let span_s = match (telemetry.first(), telemetry.last()) {
-        (Some(a), Some(b)) => (b.header.stamp_ns - a.header.stamp_ns) as f64 * 1e-9,
+        (Some(a), Some(b)) => b.header.stamp_ns.saturating_sub(a.header.stamp_ns) as f64 * 1e-9,
         _ => 0.0,
     };
     let missed = telemetry.last().map(|t| t.missed_deadlines).unwrap_or(0);
