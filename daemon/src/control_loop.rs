@@ -5,7 +5,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use gaitd_ipc::{Ipc, IpcError, Listener, Notifier, Publisher, Subscriber, Topic, Wake};
+use gaitd_ipc::{Ipc, IpcError, Listener, Notifier, Publisher, Subscriber, Wake};
 use gaitd_schema::validate::{accept, SeqEvent};
 use gaitd_schema::{operator_mode, LowCmd, LowState, Message, OperatorCmd, SeqTracker, Telemetry};
 
@@ -57,10 +57,10 @@ impl ControlLoop {
     pub fn new(cfg: Config, ipc: &Ipc) -> Result<Self, IpcError> {
         let session = gaitd_ipc::new_session_id();
         let ports = Ports {
-            state_sub: ipc.subscriber(Topic::LowState)?,
-            operator_sub: ipc.subscriber(Topic::Operator)?,
-            cmd_pub: ipc.publisher(Topic::LowCmd, session)?,
-            telemetry_pub: ipc.publisher(Topic::Telemetry, session)?,
+            state_sub: ipc.subscriber()?,
+            operator_sub: ipc.subscriber()?,
+            cmd_pub: ipc.publisher(session)?,
+            telemetry_pub: ipc.publisher(session)?,
             cmd_ready: ipc.notifier(Wake::Cmd)?,
             state_ready: ipc.listener(Wake::State)?,
         };
@@ -96,7 +96,8 @@ impl ControlLoop {
     pub fn run(&mut self, shutdown: &AtomicBool, limits: RunLimits) -> Result<(), IpcError> {
         gaitd_ipc::tighten_timer_slack();
         let start = monotonic_ns();
-        self.ws.stats = LoopStats::new(start);
+        self.ws.stats.started_ns = start;
+        self.ws.stats.last_ns = start;
         let end_ns = limits.max_duration.map(|d| start + d.as_nanos() as u64);
         let done = |ws: &Workspace| {
             shutdown.load(Ordering::Relaxed)
@@ -108,7 +109,9 @@ impl ControlLoop {
                 let mut schedule = Schedule::starting_at(start + self.cfg.period_ns(), self.cfg.period_ns());
                 while !done(&self.ws) {
                     let wake = schedule.wait();
-                    self.realtime_tick(wake, schedule.period_ns())?;
+                    self.ws.stats.missed_deadlines += wake.skipped;
+                    self.receive_state();
+                    self.tick(wake.woke_ns, wake.deadline_ns, schedule.period_ns())?;
                 }
                 self.shutdown_damping(Some(&mut schedule))
             }
@@ -124,13 +127,6 @@ impl ControlLoop {
                 self.shutdown_damping(None)
             }
         }
-    }
-
-    fn realtime_tick(&mut self, wake: crate::timer::Wake, period_ns: u64) -> Result<(), IpcError> {
-        self.ws.stats.missed_deadlines += wake.skipped;
-        self.receive_state();
-        self.tick(wake.woke_ns, wake.deadline_ns, period_ns)?;
-        Ok(())
     }
 
     /// Drains the state subscriber; true if a new valid state arrived.

@@ -153,16 +153,16 @@ fn bad_command_lines_and_configs_are_clear_errors() {
 /// counted under its own reason in telemetry, and the daemon keeps serving good states.
 #[test]
 fn the_daemon_rejects_and_counts_hostile_states_and_keeps_running() {
-    use gaitd_ipc::{Ipc, Topic, Wake};
+    use gaitd_ipc::{Ipc, Wake};
     use gaitd_schema::{LowCmd, LowState, Message, RejectReason, Telemetry, SCHEMA_VERSION};
     let _serial = gaitd_e2e::exclusive();
 
     let prefix = unique_prefix("hostile");
     let ipc = Ipc::new(&prefix, "fake-robot").unwrap();
-    let state_pub = ipc.publisher::<LowState>(Topic::LowState, 77).unwrap();
+    let state_pub = ipc.publisher::<LowState>(77).unwrap();
     let state_ready = ipc.notifier(Wake::State).unwrap();
-    let cmd_sub = ipc.subscriber::<LowCmd>(Topic::LowCmd).unwrap();
-    let telemetry_sub = ipc.subscriber::<Telemetry>(Topic::Telemetry).unwrap();
+    let cmd_sub = ipc.subscriber::<LowCmd>().unwrap();
+    let telemetry_sub = ipc.subscriber::<Telemetry>().unwrap();
     let daemon = Proc::spawn("gaitd", &["--lockstep", "--prefix", &prefix]);
 
     let good = |seq: u64| {

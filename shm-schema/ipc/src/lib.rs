@@ -7,7 +7,7 @@
 use std::fmt;
 use std::time::Duration;
 
-use gaitd_schema::{Message, SCHEMA_LAYOUT_HASH, SCHEMA_VERSION};
+use gaitd_schema::{Message, MessageKind, SCHEMA_LAYOUT_HASH, SCHEMA_VERSION};
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::AttributeVerifier;
 use iceoryx2::service::builder::event::EventOpenOrCreateError;
@@ -40,6 +40,17 @@ pub enum Topic {
 }
 
 impl Topic {
+    /// The topic that carries messages of `kind`: each message type has exactly one.
+    pub const fn of(kind: MessageKind) -> Topic {
+        match kind {
+            MessageKind::LowState => Topic::LowState,
+            MessageKind::LowCmd => Topic::LowCmd,
+            MessageKind::OperatorCmd => Topic::Operator,
+            MessageKind::SimTruth => Topic::Truth,
+            MessageKind::Telemetry => Topic::Telemetry,
+        }
+    }
+
     pub const fn name(self) -> &'static str {
         match self {
             Topic::LowState => "low_state",
@@ -188,9 +199,9 @@ impl Ipc {
 
     fn open_pubsub<M: Message + ZeroCopySend + fmt::Debug>(
         &self,
-        topic: Topic,
     ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, M, ()>, IpcError>
     {
+        let topic = Topic::of(M::KIND);
         let name = self.service_name(topic.name())?;
         self.node
             .service_builder(&name)
@@ -205,13 +216,13 @@ impl Ipc {
             .map_err(|e| pubsub_error(&name, e))
     }
 
-    /// A publisher for `M` on `topic`; it stamps every header.
+    /// A publisher on `M`'s topic; it stamps every header with `session` and a sequence number.
     pub fn publisher<M: Message + ZeroCopySend + fmt::Debug>(
         &self,
-        topic: Topic,
         session: u64,
     ) -> Result<Publisher<M>, IpcError> {
-        let service = self.open_pubsub::<M>(topic)?;
+        let topic = Topic::of(M::KIND);
+        let service = self.open_pubsub::<M>()?;
         let port = service
             .publisher_builder()
             .create()
@@ -227,12 +238,10 @@ impl Ipc {
         })
     }
 
-    /// A subscriber for `M` on `topic`.
-    pub fn subscriber<M: Message + ZeroCopySend + fmt::Debug>(
-        &self,
-        topic: Topic,
-    ) -> Result<Subscriber<M>, IpcError> {
-        let service = self.open_pubsub::<M>(topic)?;
+    /// A subscriber on `M`'s topic.
+    pub fn subscriber<M: Message + ZeroCopySend + fmt::Debug>(&self) -> Result<Subscriber<M>, IpcError> {
+        let topic = Topic::of(M::KIND);
+        let service = self.open_pubsub::<M>()?;
         let port = service
             .subscriber_builder()
             .create()
@@ -484,8 +493,8 @@ mod tests {
     #[test]
     fn messages_round_trip_with_stamped_headers() {
         let ipc = Ipc::new(&prefix("roundtrip"), "t").unwrap();
-        let sub = ipc.subscriber::<LowState>(Topic::LowState).unwrap();
-        let mut publ = ipc.publisher::<LowState>(Topic::LowState, 42).unwrap();
+        let sub = ipc.subscriber::<LowState>().unwrap();
+        let mut publ = ipc.publisher::<LowState>(42).unwrap();
         let mut m = LowState::empty(0);
         m.q = [0.0, 0.9, -1.8, 0.5, 0.9, -1.8, 0.0, 0.9, -1.8, 0.0, 0.9, -1.8];
         m.temperature_c = [25.0; 12];
@@ -528,10 +537,7 @@ mod tests {
             .enable_safe_overflow(true)
             .create_with_attributes(&spec)
             .unwrap();
-        let err = ipc
-            .subscriber::<LowState>(Topic::LowState)
-            .err()
-            .expect("must fail");
+        let err = ipc.subscriber::<LowState>().err().expect("must fail");
         assert!(matches!(err, IpcError::SchemaMismatch { .. }), "{err:?}");
         assert!(err.to_string().contains("another schema"), "{err}");
     }
@@ -540,7 +546,7 @@ mod tests {
     fn a_different_payload_type_is_a_schema_mismatch() {
         let p = prefix("types");
         let ipc = Ipc::new(&p, "t").unwrap();
-        let _state = ipc.subscriber::<LowState>(Topic::LowState).unwrap();
+        let _state = ipc.subscriber::<LowState>().unwrap();
         // Opening the LowState service as if it carried LowCmd.
         let name = ServiceName::new(&format!("{p}/low_state")).unwrap();
         let r = ipc

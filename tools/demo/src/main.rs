@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use gaitd_ipc::{Ipc, Topic};
+use gaitd_ipc::Ipc;
 use gaitd_schema::{SimTruth, Telemetry, Validate};
 
 #[derive(Parser, Debug)]
@@ -87,8 +87,8 @@ fn run() -> Result<bool> {
     let prefix = format!("gaitd-demo-{}", std::process::id());
     // Subscribe before anything runs so the observer misses nothing.
     let ipc = Ipc::new(&prefix, "gaitd-demo")?;
-    let truth_sub = ipc.subscriber::<SimTruth>(Topic::Truth)?;
-    let telemetry_sub = ipc.subscriber::<Telemetry>(Topic::Telemetry)?;
+    let truth_sub = ipc.subscriber::<SimTruth>()?;
+    let telemetry_sub = ipc.subscriber::<Telemetry>()?;
 
     let mut daemon_cmd = Command::new(bin_dir.join("gaitd"));
     daemon_cmd.args(["--prefix", &prefix]);

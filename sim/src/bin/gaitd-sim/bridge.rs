@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::anyhow;
-use gaitd_ipc::{monotonic_ns, sleep_until, Ipc, Listener, Notifier, Publisher, Subscriber, Topic, Wake};
+use gaitd_ipc::{monotonic_ns, sleep_until, Ipc, Listener, Notifier, Publisher, Subscriber, Wake};
 use gaitd_schema::validate::accept;
 use gaitd_schema::{LowCmd, LowState, Message, OperatorCmd, SeqTracker, SimTruth};
 use gaitd_sim::env::Go1Env;
@@ -55,14 +55,14 @@ impl Bridge {
         let session = gaitd_ipc::new_session_id();
         let ipc_err = |e: gaitd_ipc::IpcError| fail(3)(e.into());
         let ports = Ports {
-            state_pub: ipc.publisher(Topic::LowState, session).map_err(ipc_err)?,
-            truth_pub: ipc.publisher(Topic::Truth, session).map_err(ipc_err)?,
+            state_pub: ipc.publisher(session).map_err(ipc_err)?,
+            truth_pub: ipc.publisher(session).map_err(ipc_err)?,
             operator_pub: if cli.no_operator {
                 None
             } else {
-                Some(ipc.publisher(Topic::Operator, session).map_err(ipc_err)?)
+                Some(ipc.publisher(session).map_err(ipc_err)?)
             },
-            cmd_sub: ipc.subscriber(Topic::LowCmd).map_err(ipc_err)?,
+            cmd_sub: ipc.subscriber().map_err(ipc_err)?,
             state_ready: ipc.notifier(Wake::State).map_err(ipc_err)?,
             cmd_ready: ipc.listener(Wake::Cmd).map_err(ipc_err)?,
         };
