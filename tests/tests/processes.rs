@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use gaitd_e2e::{minimal_go1_mjcf, unique_prefix, Csv, Output, Proc};
+use gaitd_e2e::{minimal_go1_mjcf, unique_prefix, Csv, Output, Proc, Scratch};
 
 /// Episode-log column of the trunk height (see sim/README.md).
 const TRUNK_Z: &str = "truth_base_pos_z";
@@ -66,9 +66,8 @@ fn assert_stands(csv: &Csv, last_s: f64, tol: f64) {
 #[test]
 fn the_daemon_stands_the_robot_up_in_lockstep() {
     let _serial = gaitd_e2e::exclusive();
-    let dir = std::env::temp_dir().join(unique_prefix("stand-lockstep"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let log = dir.join("episode.csv");
+    let dir = Scratch::new("stand-lockstep");
+    let log = dir.path("episode.csv");
     let summary = lockstep_run("stand-lockstep", "5", &log);
     assert!(summary.contains("fallen no"), "{summary}");
     let csv = Csv::read(&log);
@@ -79,22 +78,19 @@ fn the_daemon_stands_the_robot_up_in_lockstep() {
     );
     // …and stands within ±1 cm of the target for the last 2 s.
     assert_stands(&csv, 2.0, 0.01);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn lockstep_runs_are_bit_identical() {
     let _serial = gaitd_e2e::exclusive();
-    let dir = std::env::temp_dir().join(unique_prefix("determinism"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let a = dir.join("a.csv");
-    let b = dir.join("b.csv");
+    let dir = Scratch::new("determinism");
+    let a = dir.path("a.csv");
+    let b = dir.path("b.csv");
     lockstep_run("det-a", "2", &a);
     lockstep_run("det-b", "2", &b);
     let (a, b) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
     assert!(a.len() > 10_000, "log too short: {} bytes", a.len());
     assert!(a == b, "two lockstep runs of one scenario gave different logs");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -111,9 +107,8 @@ fn the_daemon_stands_the_robot_up_in_real_time() {
 
 #[test]
 fn the_simulator_loads_a_foreign_go1_model_with_model_flag() {
-    let dir = std::env::temp_dir().join(unique_prefix("model"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("minimal_go1.xml");
+    let dir = Scratch::new("model");
+    let path = dir.path("minimal_go1.xml");
     std::fs::write(&path, minimal_go1_mjcf()).unwrap();
     let p = path.display().to_string();
     let out = Proc::spawn("gaitd-sim", &["--model", &p, "--check"]).wait(Duration::from_secs(30));
@@ -125,7 +120,6 @@ fn the_simulator_loads_a_foreign_go1_model_with_model_flag() {
     let out = Proc::spawn("gaitd-sim", &["--model", &p, "--check"]).wait(Duration::from_secs(30));
     assert_eq!(out.status.and_then(|s| s.code()), Some(2), "{out:?}");
     assert!(out.stderr.contains("RL_calf_joint"), "{}", out.stderr);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -139,14 +133,12 @@ fn bad_command_lines_and_configs_are_clear_errors() {
     assert_eq!(out.status.and_then(|s| s.code()), Some(2), "{out:?}");
     assert!(out.stderr.contains("scenario"), "{}", out.stderr);
 
-    let dir = std::env::temp_dir().join(unique_prefix("badcfg"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("gaitd.toml");
+    let dir = Scratch::new("badcfg");
+    let cfg = dir.path("gaitd.toml");
     std::fs::write(&cfg, "rate_hz = -5.0\n").unwrap();
     let out = Proc::spawn("gaitd", &["--config", &cfg.display().to_string()]).wait(Duration::from_secs(30));
     assert_eq!(out.status.and_then(|s| s.code()), Some(2), "{out:?}");
     assert!(out.stderr.contains("rate_hz"), "{}", out.stderr);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// Acts as a hostile robot towards a real daemon: every kind of bad LowState is rejected,
@@ -249,9 +241,8 @@ fn the_daemon_rejects_and_counts_hostile_states_and_keeps_running() {
 /// gets `signal` after `after_s` while the simulator runs on; otherwise SIGINT once the
 /// simulator finished. Returns both outputs and the episode log.
 fn realtime_run(test: &str, duration: f64, stop: Option<(i32, f64)>) -> (Output, Output, Csv) {
-    let dir = std::env::temp_dir().join(unique_prefix(test));
-    std::fs::create_dir_all(&dir).unwrap();
-    let log = dir.join("episode.csv");
+    let dir = Scratch::new(test);
+    let log = dir.path("episode.csv");
     let prefix = unique_prefix(test);
     let (log_s, duration) = (log.display().to_string(), duration.to_string());
     let daemon = Proc::spawn("gaitd", &["--prefix", &prefix]);
@@ -283,7 +274,6 @@ fn realtime_run(test: &str, duration: f64, stop: Option<(i32, f64)>) -> (Output,
     };
     sim.assert_success();
     let csv = Csv::read(&log);
-    std::fs::remove_dir_all(&dir).ok();
     (sim, daemon, csv)
 }
 
@@ -380,9 +370,8 @@ fn the_daemon_refuses_a_peer_of_another_schema_at_start_up() {
 #[test]
 fn the_daemon_survives_a_simulator_restart_and_stands_the_new_robot() {
     let _serial = gaitd_e2e::exclusive();
-    let dir = std::env::temp_dir().join(unique_prefix("restart"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let log = dir.join("second.csv");
+    let dir = Scratch::new("restart");
+    let log = dir.path("second.csv");
     let prefix = unique_prefix("restart");
     let daemon = Proc::spawn("gaitd", &["--prefix", &prefix]);
     let scenario = stand_scenario();
@@ -409,5 +398,4 @@ fn the_daemon_survives_a_simulator_restart_and_stands_the_new_robot() {
     d.assert_success();
     assert!(d.stdout.contains("peer restarts 1"), "{}", d.stdout);
     assert_stands(&Csv::read(&log), 1.5, 0.02);
-    std::fs::remove_dir_all(&dir).ok();
 }
