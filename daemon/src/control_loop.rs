@@ -34,7 +34,6 @@ struct Ports {
 /// One loop's mutable data, preallocated (the mjData of the daemon).
 struct Workspace {
     state: LowState,
-    have_state: bool,
     state_seq: SeqTracker,
     operator: OperatorCmd,
     operator_seq: SeqTracker,
@@ -43,6 +42,13 @@ struct Workspace {
     telemetry: Telemetry,
     stats: LoopStats,
     prev_wake_ns: u64,
+}
+
+impl Workspace {
+    /// Whether any valid state was ever accepted (the tracker remembers the last one).
+    fn have_state(&self) -> bool {
+        self.state_seq.last().is_some()
+    }
 }
 
 pub struct ControlLoop {
@@ -69,7 +75,6 @@ impl ControlLoop {
         let now = monotonic_ns();
         let ws = Workspace {
             state: LowState::empty(0),
-            have_state: false,
             state_seq: SeqTracker::new(),
             operator,
             operator_seq: SeqTracker::new(),
@@ -140,7 +145,6 @@ impl ControlLoop {
                             self.ws.stats.peer_restarts += 1;
                         }
                         self.ws.state = msg;
-                        self.ws.have_state = true;
                         fresh = true;
                     }
                     Err(r) => self.ws.stats.reject(r.reason()),
@@ -171,16 +175,17 @@ impl ControlLoop {
     fn tick(&mut self, woke_ns: u64, deadline_ns: u64, period_ns: u64) -> Result<(), IpcError> {
         self.receive_operator();
         let ws = &mut self.ws;
-        if ws.have_state && ws.stale_ticks > 0 {
+        let have_state = ws.have_state();
+        if have_state && ws.stale_ticks > 0 {
             ws.stats.stale_state_ticks += 1;
         }
         let input = TickInput {
-            state: ws.have_state.then_some(&ws.state),
+            state: have_state.then_some(&ws.state),
             stale_ticks: ws.stale_ticks,
             operator_mode: ws.operator.mode,
         };
         self.controller.tick(&input, &mut ws.cmd);
-        ws.cmd.state_seq = if ws.have_state { ws.state.header.seq } else { 0 };
+        ws.cmd.state_seq = if have_state { ws.state.header.seq } else { 0 };
         self.ports.cmd_pub.publish(&mut ws.cmd)?;
         self.ports.cmd_ready.notify()?;
         let sent_ns = ws.cmd.header.stamp_ns;
@@ -201,7 +206,7 @@ impl ControlLoop {
         t.period_ns = delta_ns(woke_ns, ws.prev_wake_ns);
         t.compute_ns = delta_ns(sent_ns, woke_ns);
         // The stamp comes from the peer: any value must be safe here.
-        t.state_to_cmd_ns = if ws.have_state {
+        t.state_to_cmd_ns = if have_state {
             delta_ns(sent_ns, ws.state.header.stamp_ns)
         } else {
             0
@@ -222,7 +227,7 @@ impl ControlLoop {
             LoopStats::record(&mut st.period, t.period_ns);
         }
         LoopStats::record(&mut st.compute, t.compute_ns);
-        if ws.have_state {
+        if have_state {
             LoopStats::record(&mut st.state_to_cmd, t.state_to_cmd_ns);
         }
         st.ticks += 1;

@@ -10,7 +10,7 @@ use std::time::Duration;
 use gaitd_schema::{Message, MessageKind, SCHEMA_LAYOUT_HASH, SCHEMA_VERSION};
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::AttributeVerifier;
-use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 
@@ -313,18 +313,18 @@ fn pubsub_error(name: &ServiceName, e: PublishSubscribeOpenOrCreateError) -> Ipc
 }
 
 fn event_error(name: &ServiceName, e: EventOpenOrCreateError) -> IpcError {
-    let detail = format!("{e:?}");
-    if detail.contains("IncompatibleAttributes") {
-        IpcError::SchemaMismatch {
-            service: name.to_string(),
-            detail,
+    match e {
+        EventOpenOrCreateError::EventOpenError(EventOpenError::IncompatibleAttributes) => {
+            IpcError::SchemaMismatch {
+                service: name.to_string(),
+                detail: format!("{e:?}"),
+            }
         }
-    } else {
-        IpcError::Iceoryx {
+        other => IpcError::Iceoryx {
             what: "opening event service".into(),
             service: name.to_string(),
-            detail,
-        }
+            detail: format!("{other:?}"),
+        },
     }
 }
 
