@@ -5,7 +5,7 @@
 CARGO ?= cargo
 MUJOCO_LIB := third_party/mujoco/lib/libmujoco.so
 
-.PHONY: all setup build demo test lint clean-ipc
+.PHONY: all setup build demo test lint clean-ipc expert-eval
 
 all: build
 
@@ -26,6 +26,12 @@ test: setup
 	$(CARGO) build -p gaitd-schema --no-default-features
 	$(CARGO) test --workspace
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+# The expert's acceptance evaluation (about 7 minutes on 2 cores): tables, CSV and figures
+# in tools/expert/results.
+expert-eval: setup
+	$(CARGO) build --release -p gaitd-expert
+	target/release/gaitd-expert eval --out tools/expert/results
 
 lint: setup
 	$(CARGO) fmt --all --check

@@ -12,7 +12,7 @@ use gaitd_schema::{operator_mode, LowCmd, LowState, Message, OperatorCmd, SeqTra
 use crate::config::{Clocking, Config};
 use crate::controller::{damping, StandController, TickInput};
 use crate::stats::LoopStats;
-use crate::timer::{delta_ns, monotonic_ns, Schedule};
+use crate::timer::{monotonic_ns, Schedule, TickTimes};
 
 /// Limits on how long the loop runs (for demos and tests); `None` runs until a signal.
 #[derive(Debug, Clone, Copy, Default)]
@@ -196,21 +196,15 @@ impl ControlLoop {
 
         let t = &mut ws.telemetry;
         t.tick = ws.stats.ticks;
-        t.deadline_ns = deadline_ns;
         t.state_seq = ws.cmd.state_seq;
-        t.wake_latency_ns = if deadline_ns > 0 {
-            delta_ns(woke_ns, deadline_ns)
-        } else {
-            0
-        };
-        t.period_ns = delta_ns(woke_ns, ws.prev_wake_ns);
-        t.compute_ns = delta_ns(sent_ns, woke_ns);
-        // The stamp comes from the peer: any value must be safe here.
-        t.state_to_cmd_ns = if have_state {
-            delta_ns(sent_ns, ws.state.header.stamp_ns)
-        } else {
-            0
-        };
+        TickTimes {
+            woke_ns,
+            deadline_ns,
+            prev_wake_ns: ws.prev_wake_ns,
+            sent_ns,
+            state_stamp_ns: have_state.then_some(ws.state.header.stamp_ns),
+        }
+        .fill(t);
         t.plan_ns = 0;
         t.missed_deadlines = ws.stats.missed_deadlines;
         t.stale_state_ticks = ws.stats.stale_state_ticks;

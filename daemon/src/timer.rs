@@ -8,6 +8,33 @@ pub fn delta_ns(later: u64, earlier: u64) -> i64 {
     (later as i128 - earlier as i128).clamp(i64::MIN as i128, i64::MAX as i128) as i64
 }
 
+/// Times of one tick, for its telemetry (all CLOCK_MONOTONIC ns; 0 where there is none).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TickTimes {
+    pub woke_ns: u64,
+    /// 0 in lockstep (no deadline).
+    pub deadline_ns: u64,
+    pub prev_wake_ns: u64,
+    pub sent_ns: u64,
+    /// The publish stamp of the state the command answers, if there was one.
+    pub state_stamp_ns: Option<u64>,
+}
+
+impl TickTimes {
+    /// Fills the timing fields of `t`. The state stamp comes from the peer: any value is safe.
+    pub fn fill(&self, t: &mut gaitd_schema::Telemetry) {
+        t.deadline_ns = self.deadline_ns;
+        t.wake_latency_ns = if self.deadline_ns > 0 {
+            delta_ns(self.woke_ns, self.deadline_ns)
+        } else {
+            0
+        };
+        t.period_ns = delta_ns(self.woke_ns, self.prev_wake_ns);
+        t.compute_ns = delta_ns(self.sent_ns, self.woke_ns);
+        t.state_to_cmd_ns = self.state_stamp_ns.map_or(0, |s| delta_ns(self.sent_ns, s));
+    }
+}
+
 /// The periodic schedule: deadline k = start + k·period.
 #[derive(Debug, Clone, Copy)]
 pub struct Schedule {
