@@ -81,7 +81,13 @@ impl ActionSpace {
     pub fn target(&self, a: &[f64; NUM_JOINTS]) -> [f64; NUM_JOINTS] {
         let mut q = [0.0; NUM_JOINTS];
         for j in 0..NUM_JOINTS {
-            q[j] = self.q_nominal[j] + self.scale[j] * a[j].clamp(-self.clip, self.clip);
+            // A non-finite action means the nominal pose, never a NaN target on the wire.
+            let aj = if a[j].is_finite() {
+                a[j].clamp(-self.clip, self.clip)
+            } else {
+                0.0
+            };
+            q[j] = self.q_nominal[j] + self.scale[j] * aj;
         }
         q
     }
@@ -148,6 +154,9 @@ mod tests {
             assert!(cmd.q_des[j] >= JOINT_MIN[j] && cmd.q_des[j] <= JOINT_MAX[j]);
             assert_eq!(cmd.kp[j], 20.0);
         }
+        let mut nan = [0.0; NUM_JOINTS];
+        nan[3] = f64::NAN;
+        assert!(s.command(&nan).q_des.iter().all(|q| q.is_finite()));
         let mut bad = s.clone();
         bad.kp = 0.0;
         assert!(bad.validate().is_err());

@@ -573,7 +573,13 @@ pub fn torque_command(o: &Observation, tau: &[f64; NUM_JOINTS]) -> LowCmd {
     for j in 0..NUM_JOINTS {
         let lim = TORQUE_LIMIT[j] as f64;
         cmd.mode[j] = motor_mode::SERVO;
-        cmd.q_des[j] = (o.q[j] as f32).clamp(JOINT_MIN[j], JOINT_MAX[j]);
+        // Unused with zero gains, but on the wire: a non-finite measurement must not reach it.
+        let q = if o.q[j].is_finite() {
+            o.q[j] as f32
+        } else {
+            0.5 * (JOINT_MIN[j] + JOINT_MAX[j])
+        };
+        cmd.q_des[j] = q.clamp(JOINT_MIN[j], JOINT_MAX[j]);
         cmd.dq_des[j] = 0.0;
         cmd.kp[j] = 0.0;
         cmd.kd[j] = 0.0;
@@ -584,4 +590,63 @@ pub fn torque_command(o: &Observation, tau: &[f64; NUM_JOINTS]) -> LowCmd {
         };
     }
     cmd
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gaitd_schema::Validate;
+
+    fn standing_obs() -> Observation {
+        let mut q = [0.0; NUM_JOINTS];
+        for leg in 0..NUM_LEGS {
+            q[3 * leg + 1] = 0.9;
+            q[3 * leg + 2] = -1.8;
+        }
+        Observation {
+            q,
+            quat: [1.0, 0.0, 0.0, 0.0],
+            base_pos: [0.0, 0.0, ExpertConfig::default().height],
+            ..Observation::default()
+        }
+    }
+
+    #[test]
+    fn standing_still_holds_the_weight_with_small_torques_on_the_wire() {
+        let mut e = Expert::new(ExpertConfig::default(), 1.0 / 330.0, Gait::trot()).unwrap();
+        let out = e.step(&standing_obs(), &Command::stand(Gait::trot()));
+        assert!(out.mpc_solved && out.stance == [true; 4]);
+        let fz: f64 = out.forces.iter().map(|f| f[2]).sum();
+        assert!((fz - 12.74 * 9.81).abs() < 15.0, "{fz}");
+        // The command passes the wire's own validation: servo mode, targets and torques in range.
+        let cmd = out.cmd;
+        assert!(cmd
+            .tau_ff
+            .iter()
+            .zip(TORQUE_LIMIT)
+            .all(|(t, l)| t.is_finite() && t.abs() <= l));
+        assert_eq!(cmd.validate(), Ok(()));
+    }
+
+    #[test]
+    fn garbage_in_gives_a_safe_command_not_a_panic() {
+        let mut e = Expert::new(ExpertConfig::default(), 1.0 / 330.0, Gait::pace()).unwrap();
+        let mut o = standing_obs();
+        for _ in 0..400 {
+            e.step(&o, &Command::stand(Gait::pace()));
+        }
+        o.q[4] = f64::NAN;
+        o.quat = [0.0; 4];
+        o.base_vel_world = [f64::INFINITY, 0.0, 0.0];
+        let c = Command {
+            vx: f64::NAN,
+            ..Command::stand(Gait::pace())
+        };
+        for _ in 0..20 {
+            let out = e.step(&o, &c);
+            assert!(out.cmd.tau_ff.iter().all(|t| t.is_finite()));
+            assert!(out.cmd_filtered.iter().all(|v| v.is_finite()));
+            assert_eq!(out.cmd.validate(), Ok(()));
+        }
+    }
 }
