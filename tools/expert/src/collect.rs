@@ -20,6 +20,7 @@ use crate::action_space::ActionSpace;
 use crate::episode::{run_episode, EpisodeSpec, Segment, Tick};
 use crate::expert::ExpertConfig;
 use crate::gait::Gait;
+use crate::{uniform, write_atomic};
 
 pub const FORMAT: &str = "gaitd-expert-dataset/1";
 
@@ -115,10 +116,6 @@ pub struct Manifest {
     pub shards: Vec<ShardInfo>,
 }
 
-fn uniform(rng: &mut Xoshiro256PlusPlus, lo: f64, hi: f64) -> f64 {
-    lo + (hi - lo) * ((rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64))
-}
-
 /// A random gait: a third of the time one of the named gaits, otherwise a uniform vector.
 fn random_gait(rng: &mut Xoshiro256PlusPlus) -> Gait {
     let freq = uniform(rng, 2.0, 4.0);
@@ -147,7 +144,8 @@ pub fn episode_specs(size: &CollectSize, seed: u64, expert: &ExpertConfig) -> Ve
         .map(|i| {
             let gait = random_gait(&mut rng);
             let mut spec = EpisodeSpec::flat(gait, uniform(&mut rng, 0.0, 2.0), 0.0);
-            spec.expert = expert.clone();
+            // One long ramp: the episode ends before any window.
+            spec.set_expert(expert.clone());
             spec.ramp_s = size.episode_s - spec.expert.stand_s;
             spec.window_s = 0.0;
             spec.seed = i as u64;
@@ -332,9 +330,7 @@ pub fn collect(dir: &Path, size: &CollectSize, seed: u64, expert: &ExpertConfig)
         shards,
     };
     let text = toml::to_string(&manifest).map_err(|e| e.to_string())?;
-    let tmp = manifest_path.with_extension("partial");
-    std::fs::write(&tmp, text).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, &manifest_path).map_err(|e| format!("{}: {e}", manifest_path.display()))?;
+    write_atomic(&manifest_path, text.as_bytes())?;
     Ok(manifest)
 }
 

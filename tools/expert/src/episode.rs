@@ -12,7 +12,6 @@ use serde::Serialize;
 
 use crate::action_space::ActionSpace;
 use crate::expert::{Command, Expert, ExpertConfig, Observation, Output};
-
 use crate::gait::Gait;
 use crate::mpc::GRAVITY;
 
@@ -40,12 +39,13 @@ pub struct Segment {
 }
 
 /// How the expert's output reaches the motors.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Drive {
     /// The expert's torques, as it commands them.
     Torque,
-    /// The same torques converted each tick into the learning action space (fixed-gain PD).
-    ActionSpace(Box<ActionSpace>),
+    /// The same torques converted each tick into the spec's learning action space
+    /// (fixed-gain PD).
+    ActionSpace,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -66,21 +66,25 @@ pub struct EpisodeSpec {
     pub seed: u64,
     pub latency_s: f64,
     pub drive: Drive,
-    /// The action space the torque-reproduction statistics are measured in.
+    /// The action space the torque-reproduction statistics are measured in (and the one
+    /// `Drive::ActionSpace` sends).
     pub action_space: ActionSpace,
     pub expert: ExpertConfig,
 }
 
+/// Time to settle after the command has ramped up, before the window, s.
+pub const SETTLE_S: f64 = 1.5;
+
 impl EpisodeSpec {
     /// Flat ground, nominal robot, a ramp long enough for `speed` at the expert's acceleration
-    /// limit plus 1.5 s to settle.
+    /// limit plus [`SETTLE_S`].
     pub fn flat(gait: Gait, speed: f64, window_s: f64) -> EpisodeSpec {
         let expert = ExpertConfig::default();
         EpisodeSpec {
             gait,
             speed,
             yaw_rate: 0.0,
-            ramp_s: speed.abs() / expert.accel_limit + 1.5,
+            ramp_s: Self::ramp_for(speed, &expert),
             window_s,
             ground_friction: PhysicsParams::default().ground_friction,
             payload_kg: 0.0,
@@ -92,6 +96,16 @@ impl EpisodeSpec {
             action_space: ActionSpace::default(),
             expert,
         }
+    }
+
+    fn ramp_for(speed: f64, expert: &ExpertConfig) -> f64 {
+        speed.abs() / expert.accel_limit + SETTLE_S
+    }
+
+    /// Another expert configuration, with the ramp fitted to its acceleration limit.
+    pub fn set_expert(&mut self, expert: ExpertConfig) {
+        self.ramp_s = Self::ramp_for(self.speed, &expert);
+        self.expert = expert;
     }
 }
 
@@ -127,12 +141,13 @@ fn clamp_tau(j: usize, t: f64) -> f64 {
     t.clamp(-l, l)
 }
 
-fn heading_velocity(t: &SimTruth) -> (f64, f64, f64) {
+/// Forward and lateral speed in the trunk's heading frame, m/s.
+fn heading_velocity(t: &SimTruth) -> (f64, f64) {
     let [w, x, y, z] = t.base_quat;
     let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
     let (s, c) = yaw.sin_cos();
     let v = t.base_lin_vel_world;
-    (c * v[0] + s * v[1], -s * v[0] + c * v[1], yaw)
+    (c * v[0] + s * v[1], -s * v[0] + c * v[1])
 }
 
 fn tilted(t: &SimTruth) -> bool {
@@ -162,6 +177,12 @@ pub type TickHook<'a> = &'a mut dyn FnMut(&Tick);
 pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<EpisodeResult, String> {
     spec.gait.validate()?;
     spec.action_space.validate()?;
+    for s in &spec.segments {
+        s.gait.validate()?;
+        if !(s.speed.is_finite() && s.yaw_rate.is_finite() && s.at_s.is_finite()) {
+            return Err(format!("segment {s:?} must be finite"));
+        }
+    }
     let params = PhysicsParams {
         ground_friction: spec.ground_friction,
         payload_kg: spec.payload_kg,
@@ -199,12 +220,6 @@ pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<Epi
         yaw_rate: spec.yaw_rate,
         gait: spec.gait,
     };
-    for s in &spec.segments {
-        s.gait.validate()?;
-        if !(s.speed.is_finite() && s.yaw_rate.is_finite() && s.at_s.is_finite()) {
-            return Err(format!("segment {s:?} must be finite"));
-        }
-    }
     let mut next_segment = 0;
     for tick in 0..ticks {
         let t = tick as f64 * dt;
@@ -230,7 +245,7 @@ pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<Epi
             env.energy_mut().start_window();
         }
         if windowed {
-            let (vx, vy, _) = heading_velocity(&truth);
+            let (vx, vy) = heading_velocity(&truth);
             n_win += 1;
             sum_vx += vx;
             sum_vx_err += (vx - cmd.vx).abs();
@@ -263,7 +278,7 @@ pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<Epi
         }
         match &spec.drive {
             Drive::Torque => env.set_command(&out.cmd),
-            Drive::ActionSpace(space) => env.set_command(&space.command(&action)),
+            Drive::ActionSpace => env.set_command(&spec.action_space.command(&action)),
         }
         for _ in 0..env.substeps() {
             let (q, dq) = (env.joint_q(), env.joint_dq());

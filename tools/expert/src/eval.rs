@@ -2,13 +2,14 @@
 //! gaits, robustness (friction, payload, lateral pushes) and the expert driven through the
 //! learning action space. Every run is seeded: the same command gives the same numbers.
 
-use rand_xoshiro::rand_core::{RngCore, SeedableRng};
+use rand_xoshiro::rand_core::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
 
 use crate::episode::{run_many, Drive, EpisodeResult, EpisodeSpec, Push};
 use crate::expert::ExpertConfig;
 use crate::gait::Gait;
+use crate::uniform;
 
 pub const GRID_SPEEDS: [f64; 4] = [0.5, 1.0, 1.5, 2.0];
 
@@ -59,10 +60,6 @@ pub struct Row {
     pub result: EpisodeResult,
 }
 
-fn uniform(rng: &mut Xoshiro256PlusPlus) -> f64 {
-    (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-}
-
 struct Job {
     row: Row,
     spec: EpisodeSpec,
@@ -71,7 +68,7 @@ struct Job {
 fn job(suite: &'static str, name: &str, spec: EpisodeSpec, push_ns: f64) -> Job {
     let drive = match spec.drive {
         Drive::Torque => "torque",
-        Drive::ActionSpace(_) => "action_space",
+        Drive::ActionSpace => "action_space",
     };
     Job {
         row: Row {
@@ -96,7 +93,7 @@ fn grid_jobs(size: &EvalSize, drive: Drive, suite: &'static str) -> Vec<Job> {
     for (name, gait) in Gait::named() {
         for speed in GRID_SPEEDS {
             let mut spec = EpisodeSpec::flat(gait, speed, size.grid_window_s);
-            spec.drive = drive.clone();
+            spec.drive = drive;
             jobs.push(job(suite, name, spec, 0.0));
         }
     }
@@ -108,9 +105,13 @@ fn random_jobs(size: &EvalSize, seed: u64) -> Vec<Job> {
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
     (0..size.random_gaits)
         .map(|i| {
-            let theta = [uniform(&mut rng), uniform(&mut rng), uniform(&mut rng)];
-            let freq = 2.0 + 2.0 * uniform(&mut rng);
-            let speed = 2.0 * uniform(&mut rng);
+            let theta = [
+                uniform(&mut rng, 0.0, 1.0),
+                uniform(&mut rng, 0.0, 1.0),
+                uniform(&mut rng, 0.0, 1.0),
+            ];
+            let freq = 2.0 + 2.0 * uniform(&mut rng, 0.0, 1.0);
+            let speed = 2.0 * uniform(&mut rng, 0.0, 1.0);
             let mut spec = EpisodeSpec::flat(Gait::new(theta, freq), speed, size.random_window_s);
             spec.seed = i as u64;
             job("random", "random", spec, 0.0)
@@ -144,7 +145,7 @@ fn robust_jobs(size: &EvalSize, seed: u64) -> Vec<Job> {
                 let dir = if k % 2 == 0 { 1.0 } else { -1.0 };
                 let duration = 0.1;
                 spec.pushes.push(Push {
-                    at_s: 1.0 + (size.robust_window_s - 3.0).max(0.0) * uniform(&mut rng),
+                    at_s: 1.0 + (size.robust_window_s - 3.0).max(0.0) * uniform(&mut rng, 0.0, 1.0),
                     force: [0.0, dir * impulse / duration, 0.0],
                     duration_s: duration,
                 });
@@ -171,11 +172,7 @@ pub fn run(size: &EvalSize, seed: u64, suites: &[String], expert: &ExpertConfig)
         jobs.extend(grid_jobs(size, Drive::Torque, "grid"));
     }
     if want("action_space") {
-        jobs.extend(grid_jobs(
-            size,
-            Drive::ActionSpace(Box::default()),
-            "grid_action_space",
-        ));
+        jobs.extend(grid_jobs(size, Drive::ActionSpace, "grid_action_space"));
     }
     if want("random") {
         jobs.extend(random_jobs(size, seed));
@@ -184,8 +181,7 @@ pub fn run(size: &EvalSize, seed: u64, suites: &[String], expert: &ExpertConfig)
         jobs.extend(robust_jobs(size, seed.wrapping_add(1)));
     }
     for j in &mut jobs {
-        j.spec.expert = expert.clone();
-        j.spec.ramp_s = j.spec.speed.abs() / expert.accel_limit + 1.5;
+        j.spec.set_expert(expert.clone());
     }
     let specs: Vec<EpisodeSpec> = jobs.iter().map(|j| j.spec.clone()).collect();
     let results = run_many(&specs);

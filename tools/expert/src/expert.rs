@@ -82,6 +82,15 @@ impl Default for ExpertConfig {
 }
 
 impl ExpertConfig {
+    /// Reads and validates a TOML config; every error names the file.
+    pub fn from_file(path: &std::path::Path) -> Result<ExpertConfig, String> {
+        let at = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+        let text = std::fs::read_to_string(path).map_err(|e| at(&e))?;
+        let cfg: ExpertConfig = toml::from_str(&text).map_err(|e| at(&e))?;
+        cfg.validate().map_err(|e| at(&e))?;
+        Ok(cfg)
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         self.mpc.validate()?;
         let pos = |name: &str, v: f64| {
@@ -117,6 +126,9 @@ impl ExpertConfig {
             if !(v.is_finite() && *v >= 0.0) {
                 return Err(format!("gains and times must be finite and >= 0, got {v}"));
             }
+        }
+        if !(self.foot_lateral_offset.is_finite() && self.pace_narrowing.is_finite()) {
+            return Err("foot_lateral_offset and pace_narrowing must be finite".into());
         }
         if !self.com_offset.iter().all(|v| v.is_finite() && v.abs() < 0.1) {
             return Err(format!("com_offset {:?} must be within 0.1 m", self.com_offset));
@@ -205,7 +217,6 @@ pub struct Expert {
     /// World x, y and yaw setpoints (None until the first observation).
     setpoint: Option<[f64; 3]>,
     time: f64,
-    ticks: u64,
     ticks_since_solve: u32,
     pub mpc_failures: u64,
     pub mpc_solves: u64,
@@ -278,20 +289,12 @@ impl Expert {
             cmd: [0.0; 3],
             setpoint: None,
             time: 0.0,
-            ticks: 0,
             ticks_since_solve: u32::MAX,
             mpc_failures: 0,
             mpc_solves: 0,
             cfg,
             dt,
         })
-    }
-
-    pub fn config(&self) -> &ExpertConfig {
-        &self.cfg
-    }
-    pub fn clock(&self) -> &GaitClock {
-        &self.clock
     }
 
     fn walking(&self) -> bool {
@@ -356,13 +359,13 @@ impl Expert {
         self.cfg.foot_lateral_offset - self.cfg.pace_narrowing * pacing(self.clock.gait())
     }
 
-    fn placement(&self, b: &Body, leg: usize, swing_left_s: f64) -> DVec3 {
+    /// Where the foot of `leg` lands if it touches down `t_touchdown` seconds from now.
+    fn placement(&self, b: &Body, leg: usize, t_touchdown: f64) -> DVec3 {
         foothold(&Placement {
-            hip_ground: self.hip_ground(b, leg, swing_left_s),
+            hip_ground: self.hip_ground(b, leg, t_touchdown),
             v: DVec3::new(b.vel.x, b.vel.y, 0.0),
             v_cmd: self.v_cmd_world(b.rpy[2]),
             yaw_rate_cmd: self.cmd[2],
-            swing_left_s: 0.0,
             stance_s: self.clock.stance_duration(),
             height: self.cfg.height,
             k_feedback: self.cfg.raibert_k,
@@ -398,8 +401,8 @@ impl Expert {
         let com_z = self.cfg.height + (b.r * DVec3::from(self.cfg.com_offset)).z;
         let sp = self.setpoint.unwrap_or([b.pos.x, b.pos.y, b.rpy[2]]);
         let com_sp = DVec3::new(sp[0], sp[1], 0.0) + b.r * DVec3::from(self.cfg.com_offset);
-        let gait = *self.clock.gait();
-        let t_st = gait.duty / gait.freq_hz;
+        let duty = self.clock.gait().duty;
+        let t_st = self.clock.stance_duration();
         for k in 0..h {
             let t = (k + 1) as f64 * dt;
             let p = com_sp + v_cmd * t;
@@ -441,7 +444,7 @@ impl Expert {
                 } else {
                     // Touchdown of the stance containing t (or the next one).
                     let ph = self.clock.phases_ahead(t)[leg];
-                    let into = if contact[leg] { ph / gait.duty * t_st } else { 0.0 };
+                    let into = if contact[leg] { ph / duty * t_st } else { 0.0 };
                     self.placement(b, leg, (t - into).max(0.0))
                 };
                 let r = foot - com_k;
@@ -494,7 +497,6 @@ impl Expert {
 
         let tau = self.leg_torques(&b, o, &stance);
         self.time += self.dt;
-        self.ticks += 1;
         let g = *self.clock.gait();
         Output {
             cmd: torque_command(o, &tau),
@@ -521,8 +523,7 @@ impl Expert {
     fn leg_torques(&self, b: &Body, o: &Observation, stance: &[bool; NUM_LEGS]) -> [f64; NUM_JOINTS] {
         let mut tau = [0.0; NUM_JOINTS];
         let phases = self.clock.leg_phases();
-        let gait = self.clock.gait();
-        let t_sw = (1.0 - gait.duty) / gait.freq_hz;
+        let t_sw = self.clock.swing_duration();
         for leg in 0..NUM_LEGS {
             let dq = DVec3::new(o.dq[3 * leg], o.dq[3 * leg + 1], o.dq[3 * leg + 2]);
             let j = b.jac[leg];

@@ -13,4 +13,20 @@ pub mod report;
 pub mod swing;
 
 pub use expert::{Command, Expert, ExpertConfig, Observation, Output};
+
+use rand_xoshiro::rand_core::RngCore;
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+/// A uniform sample in [lo, hi) from the top 53 bits of the generator.
+pub(crate) fn uniform(rng: &mut Xoshiro256PlusPlus, lo: f64, hi: f64) -> f64 {
+    lo + (hi - lo) * ((rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64))
+}
+
+/// Writes `bytes` to `path` through a `.partial` file and a rename, so a reader never sees a
+/// half-written file.
+pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<(), String> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, bytes).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))
+}
 pub use gait::{Gait, GaitClock};

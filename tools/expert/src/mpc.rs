@@ -6,7 +6,7 @@
 //! swing are removed before the QP is built.
 
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
 use gaitd_schema::NUM_LEGS;
 use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, Vector3};
 use serde::{Deserialize, Serialize};
@@ -121,7 +121,7 @@ pub struct ConvexMpc {
     bs: DMatrix<f64>,
     /// Ground reaction forces on the robot (world frame) of the first step, N.
     first: [[f64; 3]; NUM_LEGS],
-    pub last_solve_iterations: u32,
+    settings: DefaultSettings<f64>,
 }
 
 impl ConvexMpc {
@@ -134,7 +134,11 @@ impl ConvexMpc {
             vars: Vec::with_capacity(cfg.horizon * NUM_LEGS),
             bs: DMatrix::zeros(NX * cfg.horizon, NU * cfg.horizon),
             first: [[0.0; 3]; NUM_LEGS],
-            last_solve_iterations: 0,
+            settings: DefaultSettings {
+                verbose: false,
+                max_iter: 60,
+                ..DefaultSettings::default()
+            },
             cfg,
         }
     }
@@ -244,16 +248,11 @@ impl ConvexMpc {
         let grad = bs.transpose() * &resid * 2.0;
 
         let (pm, am, bvec) = self.qp_matrices(&hess, n);
-        let settings = DefaultSettingsBuilder::default()
-            .verbose(false)
-            .max_iter(60)
-            .build()
-            .map_err(|e| MpcError::Solver(format!("{e:?}")))?;
         let cones = [NonnegativeConeT(bvec.len())];
+        let settings = self.settings.clone();
         let mut solver = DefaultSolver::new(&pm, grad.as_slice(), &am, &bvec, &cones, settings)
             .map_err(|e| MpcError::Solver(format!("{e:?}")))?;
         solver.solve();
-        self.last_solve_iterations = solver.info.iterations;
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {}
             s => return Err(MpcError::Solver(format!("{s:?}"))),

@@ -8,6 +8,7 @@ use plotters::prelude::*;
 
 use crate::eval::{Row, FRICTIONS, GRID_SPEEDS, PAYLOADS, PUSHES_NS, ROBUST_SPEED};
 use crate::gait::Gait;
+use crate::write_atomic;
 
 /// Fonts the figures can use, in order of preference (DejaVu ships with most Linux images).
 const FONT_PATHS: [&str; 3] = [
@@ -15,12 +16,6 @@ const FONT_PATHS: [&str; 3] = [
     "/usr/share/fonts/dejavu/DejaVuSans.ttf",
     "/usr/share/fonts/TTF/DejaVuSans.ttf",
 ];
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
-}
 
 fn opt(v: Option<f64>) -> String {
     v.map_or_else(String::new, |x| format!("{x:.4}"))
@@ -398,9 +393,7 @@ fn random_figure(path: &Path, rnd: &[&Row]) -> PlotResult {
 /// `dir` (created if missing). Figures are drawn to a temporary name and renamed.
 pub fn write(dir: &Path, rows: &[Row], command: &str) -> Result<(), String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let io = |p: &Path, e: std::io::Error| format!("{}: {e}", p.display());
-    let p = dir.join("expert_eval.csv");
-    write_atomic(&p, csv(rows).as_bytes()).map_err(|e| io(&p, e))?;
+    write_atomic(&dir.join("expert_eval.csv"), csv(rows).as_bytes())?;
     register_font()?;
     let figures: [(&str, &str); 2] = [("fixed_gaits.png", "grid"), ("random_gaits.png", "random")];
     for (name, which) in figures {
@@ -416,9 +409,8 @@ pub fn write(dir: &Path, rows: &[Row], command: &str) -> Result<(), String> {
         };
         drawn.map_err(|e| format!("{name}: {e}"))?;
         let fin = dir.join(name);
-        std::fs::rename(&tmp, &fin).map_err(|e| io(&fin, e))?;
+        std::fs::rename(&tmp, &fin).map_err(|e| format!("{}: {e}", fin.display()))?;
     }
-    let p = dir.join("expert_eval.md");
-    write_atomic(&p, markdown(rows, command).as_bytes()).map_err(|e| io(&p, e))?;
+    write_atomic(&dir.join("expert_eval.md"), markdown(rows, command).as_bytes())?;
     Ok(())
 }

@@ -33,12 +33,12 @@ pub fn swing_point(start: DVec3, target: DVec3, height: f64, s: f64, duration: f
 
 /// Inputs of the foot placement rule for one leg, world frame.
 pub struct Placement {
-    /// The hip's ground projection now (with the lateral offset of the thigh), z at foot level.
+    /// The hip's ground projection at touchdown (with the lateral offset of the thigh), z at
+    /// foot level: the caller moves it along the commanded velocity for the swing left.
     pub hip_ground: DVec3,
     pub v: DVec3,
     pub v_cmd: DVec3,
     pub yaw_rate_cmd: f64,
-    pub swing_left_s: f64,
     pub stance_s: f64,
     pub height: f64,
     pub k_feedback: f64,
@@ -48,7 +48,7 @@ pub struct Placement {
 /// Where the swing foot should land: under where the hip will be at mid-stance, corrected by
 /// the velocity error (Raibert) and the centripetal term.
 pub fn foothold(p: &Placement) -> DVec3 {
-    let mut off = p.v_cmd * p.swing_left_s + p.v * (0.5 * p.stance_s) + (p.v - p.v_cmd) * p.k_feedback;
+    let mut off = p.v * (0.5 * p.stance_s) + (p.v - p.v_cmd) * p.k_feedback;
     let w = DVec3::new(0.0, 0.0, p.yaw_rate_cmd);
     off += p.v.cross(w) * (0.5 * p.height / super::mpc::GRAVITY);
     off.x = off.x.clamp(-p.max_offset, p.max_offset);
@@ -94,12 +94,12 @@ mod tests {
 
     #[test]
     fn footholds_lead_the_hip_by_the_speed_and_are_clamped() {
+        // The hip 0.1 s of swing ahead at 1 m/s.
         let base = Placement {
-            hip_ground: DVec3::new(1.0, 0.0, 0.02),
+            hip_ground: DVec3::new(1.1, 0.0, 0.02),
             v: DVec3::new(1.0, 0.0, 0.0),
             v_cmd: DVec3::new(1.0, 0.0, 0.0),
             yaw_rate_cmd: 0.0,
-            swing_left_s: 0.1,
             stance_s: 0.2,
             height: 0.28,
             k_feedback: 0.03,
@@ -117,6 +117,7 @@ mod tests {
             v: DVec3::new(9.0, 0.0, 0.0),
             ..base
         });
-        assert!((far.x - 1.3).abs() < 1e-12);
+        // Clamped at max_offset from the hip at touchdown.
+        assert!((far.x - (base.hip_ground.x + base.max_offset)).abs() < 1e-12);
     }
 }

@@ -40,7 +40,7 @@ fn the_action_space_reproduces_the_expert_torques_and_walks() {
         torque.repro_rms_nm,
         torque.torque_rms_nm
     );
-    spec.drive = Drive::ActionSpace(Box::default());
+    spec.drive = Drive::ActionSpace;
     let pd = run_episode(&spec, None).unwrap();
     assert!(!pd.fell && (pd.mean_vx - 1.0).abs() < 0.1, "{pd:?}");
 }

@@ -54,56 +54,58 @@ enum Cmd {
     Episode(EpisodeArgs),
     /// The acceptance evaluation: fixed-gait grid, random gaits, robustness, action space.
     /// Writes expert_eval.{csv,md} and the figures into --out.
-    Eval {
-        #[arg(long, default_value = "results/expert")]
-        out: PathBuf,
-        /// A seconds-long smoke version of every suite.
-        #[arg(long)]
-        quick: bool,
-        #[arg(long, default_value_t = 2026)]
-        seed: u64,
-        /// Only these suites (grid, action_space, random, robust); all by default.
-        #[arg(long, value_delimiter = ',')]
-        suites: Vec<String>,
-        /// Number of random gait vectors (default 200, 4 with --quick).
-        #[arg(long)]
-        random_gaits: Option<usize>,
-        /// Expert configuration (TOML) for every episode; defaults when absent.
-        #[arg(long)]
-        config: Option<PathBuf>,
-    },
+    Eval(EvalArgs),
     /// Data generation: random gaits and commands on every core, recorded into safetensors
     /// shards and a dataset.toml manifest in --out (which must not hold a dataset yet).
-    Collect {
-        #[arg(long)]
-        out: PathBuf,
-        #[arg(long, default_value_t = 100)]
-        episodes: usize,
-        /// Length of each episode, s.
-        #[arg(long, default_value_t = 20.0)]
-        seconds: f64,
-        /// Mean time between command changes, s.
-        #[arg(long, default_value_t = 4.0)]
-        segment: f64,
-        #[arg(long, default_value_t = 10)]
-        episodes_per_shard: usize,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Expert configuration (TOML); defaults when absent.
-        #[arg(long)]
-        config: Option<PathBuf>,
-    },
+    Collect(CollectArgs),
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    #[arg(long, default_value = "results/expert")]
+    out: PathBuf,
+    /// A seconds-long smoke version of every suite.
+    #[arg(long)]
+    quick: bool,
+    #[arg(long, default_value_t = 2026)]
+    seed: u64,
+    /// Only these suites (grid, action_space, random, robust); all by default.
+    #[arg(long, value_delimiter = ',')]
+    suites: Vec<String>,
+    /// Number of random gait vectors (default 200, 4 with --quick).
+    #[arg(long)]
+    random_gaits: Option<usize>,
+    /// Expert configuration (TOML) for every episode; defaults when absent.
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct CollectArgs {
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Length of each episode, s.
+    #[arg(long, default_value_t = 20.0)]
+    seconds: f64,
+    /// Mean time between command changes, s.
+    #[arg(long, default_value_t = 4.0)]
+    segment: f64,
+    #[arg(long, default_value_t = 10)]
+    episodes_per_shard: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Expert configuration (TOML); defaults when absent.
+    #[arg(long)]
+    config: Option<PathBuf>,
 }
 
 fn load_config(path: &Option<PathBuf>) -> anyhow::Result<ExpertConfig> {
-    let Some(path) = path else {
-        return Ok(ExpertConfig::default());
-    };
-    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    let cfg: ExpertConfig = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    cfg.validate()
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    Ok(cfg)
+    match path {
+        Some(p) => ExpertConfig::from_file(p).map_err(anyhow::Error::msg),
+        None => Ok(ExpertConfig::default()),
+    }
 }
 
 fn episode(a: &EpisodeArgs) -> anyhow::Result<()> {
@@ -120,7 +122,7 @@ fn episode(a: &EpisodeArgs) -> anyhow::Result<()> {
         anyhow::bail!("speed must be within ±3 m/s and the window > 0 s");
     }
     let mut spec = EpisodeSpec::flat(g, speed, window);
-    spec.expert = load_config(&a.config)?;
+    spec.set_expert(load_config(&a.config)?);
     let t0 = std::time::Instant::now();
     let mut rows = Vec::new();
     let mut hook = |k: &Tick| {
@@ -154,15 +156,6 @@ fn episode(a: &EpisodeArgs) -> anyhow::Result<()> {
     }
     println!("{r:#?}\nwall {:.2} s", t0.elapsed().as_secs_f64());
     Ok(())
-}
-
-struct EvalArgs {
-    out: PathBuf,
-    quick: bool,
-    seed: u64,
-    suites: Vec<String>,
-    random_gaits: Option<usize>,
-    config: Option<PathBuf>,
 }
 
 fn eval(a: &EvalArgs) -> anyhow::Result<()> {
@@ -203,15 +196,17 @@ fn eval(a: &EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn collect(
-    out: &std::path::Path,
-    size: &gaitd_expert::collect::CollectSize,
-    seed: u64,
-    config: &Option<PathBuf>,
-) -> anyhow::Result<()> {
-    let expert = load_config(config)?;
+fn collect(a: &CollectArgs) -> anyhow::Result<()> {
+    let expert = load_config(&a.config)?;
+    let size = gaitd_expert::collect::CollectSize {
+        episodes: a.episodes,
+        episode_s: a.seconds,
+        episodes_per_shard: a.episodes_per_shard,
+        segment_s: a.segment,
+    };
+    let out = &a.out;
     let t0 = std::time::Instant::now();
-    let m = gaitd_expert::collect::collect(out, size, seed, &expert).map_err(anyhow::Error::msg)?;
+    let m = gaitd_expert::collect::collect(out, &size, a.seed, &expert).map_err(anyhow::Error::msg)?;
     println!(
         "{} episodes ({} fell), {} ticks ({:.0} s simulated) in {:.1} s wall; {} shards and dataset.toml in {}",
         m.episodes,
@@ -233,40 +228,8 @@ fn main() -> ExitCode {
             Err(e) => Err(e),
         },
         Cmd::Episode(a) => episode(&a),
-        Cmd::Collect {
-            out,
-            episodes,
-            seconds,
-            segment,
-            episodes_per_shard,
-            seed,
-            config,
-        } => collect(
-            &out,
-            &gaitd_expert::collect::CollectSize {
-                episodes,
-                episode_s: seconds,
-                episodes_per_shard,
-                segment_s: segment,
-            },
-            seed,
-            &config,
-        ),
-        Cmd::Eval {
-            out,
-            quick,
-            seed,
-            suites,
-            random_gaits,
-            config,
-        } => eval(&EvalArgs {
-            out,
-            quick,
-            seed,
-            suites,
-            random_gaits,
-            config,
-        }),
+        Cmd::Eval(a) => eval(&a),
+        Cmd::Collect(a) => collect(&a),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

@@ -147,14 +147,7 @@ impl Settings {
             }
         }
         let expert = match &a.config {
-            Some(p) => {
-                let text = std::fs::read_to_string(p).map_err(|e| format!("config {}: {e}", p.display()))?;
-                let cfg: ExpertConfig =
-                    toml::from_str(&text).map_err(|e| format!("config {}: {e}", p.display()))?;
-                cfg.validate()
-                    .map_err(|e| format!("config {}: {e}", p.display()))?;
-                cfg
-            }
+            Some(p) => ExpertConfig::from_file(p).map_err(|e| format!("config {e}"))?,
             None => ExpertConfig::default(),
         };
         // The daemon's damping, so both controllers make the robot safe the same way.
