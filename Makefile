@@ -5,7 +5,7 @@
 CARGO ?= cargo
 MUJOCO_LIB := third_party/mujoco/lib/libmujoco.so
 
-.PHONY: all setup build demo test lint clean-ipc expert-eval
+.PHONY: all setup build demo test lint clean-ipc expert-eval bench shadow-run
 
 all: build
 
@@ -36,3 +36,14 @@ expert-eval: setup
 lint: setup
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+# The planner benchmarks in one table (FMA peaks, MLP kernels, plan latency of both profiles,
+# the JAX reference on the same core); installs JAX into target/jax-venv the first time.
+bench: setup
+	tools/bench/jax/setup.sh
+	$(CARGO) build --release -p gaitd-bench
+	target/release/gaitd-bench --out tools/bench/results/bench.md
+
+# Five minutes of the realtime profile in shadow mode against the simulator, at 330 Hz.
+shadow-run: setup
+	tools/bench/shadow_run.sh 300

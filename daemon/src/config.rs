@@ -1,9 +1,50 @@
 //! Daemon configuration (TOML). Every field has a default; unknown fields and bad values are
 //! errors at start-up, never surprises in the loop.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
+use gaitd_planner::PlannerSection;
 use serde::Deserialize;
+
+/// What drives the robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// The stand controller only (no weights needed).
+    Stand,
+    /// The cloned policy with a fixed gait (the baselines), on WALK.
+    Policy,
+    /// The MPPI planner, gait chosen by the plan, on WALK.
+    Mppi,
+    /// Plan every tick and publish the plan in telemetry, but send the stand controller's
+    /// command: how timing is validated before a controller is trusted with the robot.
+    Shadow,
+}
+
+impl Mode {
+    pub fn needs_weights(self) -> bool {
+        self != Mode::Stand
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GaitConfig {
+    /// The gait before the operator or the planner picks one (θ1, θ2, θ3): trot.
+    pub theta: [f32; 3],
+    pub freq_hz: f32,
+    pub duty: f32,
+}
+
+impl Default for GaitConfig {
+    fn default() -> Self {
+        GaitConfig {
+            theta: [0.5, 0.0, 0.0],
+            freq_hz: 3.0,
+            duty: 0.5,
+        }
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -29,6 +70,14 @@ pub struct Config {
     /// Robot mass for the gravity feed-forward, kg.
     pub robot_mass_kg: f32,
     pub stand: StandConfig,
+    pub mode: Mode,
+    /// Directory of dreamer weights (manifest.toml + safetensors); needed by every mode but
+    /// `stand`.
+    pub weights: Option<PathBuf>,
+    /// A plan must finish this long before the tick's deadline, µs (time to publish).
+    pub plan_margin_us: u32,
+    pub gait: GaitConfig,
+    pub planner: PlannerSection,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -54,6 +103,14 @@ impl Default for Config {
             damping_kd: 3.0,
             robot_mass_kg: 12.74,
             stand: StandConfig::default(),
+            mode: Mode::Stand,
+            weights: None,
+            plan_margin_us: 300,
+            gait: GaitConfig::default(),
+            planner: PlannerSection {
+                profile: Some("realtime".into()),
+                ..PlannerSection::default()
+            },
         }
     }
 }
@@ -76,6 +133,8 @@ pub enum ConfigError {
     Read { path: String, source: std::io::Error },
     #[error("config {path}: {message}")]
     Parse { path: String, message: String },
+    #[error("config: {0}")]
+    Planner(String),
     #[error("config: {field} = {value} is invalid: {why}")]
     Invalid {
         field: &'static str,
@@ -184,6 +243,39 @@ impl Config {
             s.kp_start,
             "must be in [0, kp]",
         )?;
+        check(
+            !self.mode.needs_weights() || self.weights.is_some(),
+            "weights",
+            "(none)",
+            "modes policy, mppi and shadow need a weights directory (weights = \"DIR\" or --weights)",
+        )?;
+        check(
+            (self.plan_margin_us as u64) * 1000 < self.period_ns(),
+            "plan_margin_us",
+            self.plan_margin_us,
+            "must be shorter than the tick period",
+        )?;
+        let g = &self.gait;
+        check(
+            g.theta.iter().all(|t| t.is_finite() && (0.0..1.0).contains(t)),
+            "gait.theta",
+            format!("{:?}", g.theta),
+            "each offset must be in [0, 1)",
+        )?;
+        check(
+            g.freq_hz.is_finite() && (1.0..=5.0).contains(&g.freq_hz),
+            "gait.freq_hz",
+            g.freq_hz,
+            "must be in 1..=5",
+        )?;
+        check(
+            g.duty.is_finite() && (0.1..=0.9).contains(&g.duty),
+            "gait.duty",
+            g.duty,
+            "must be in 0.1..=0.9",
+        )?;
+        gaitd_planner::PlannerConfig::from_section(&self.planner)
+            .map_err(|e| ConfigError::Planner(e.to_string()))?;
         Ok(())
     }
 
@@ -233,6 +325,22 @@ mod tests {
         assert!(e.contains("stand.height_m"), "{e}");
         let e = Config::from_toml("clocking = \"fast\"").unwrap_err().to_string();
         assert!(e.contains("clocking") || e.contains("fast"), "{e}");
+        let e = Config::from_toml("mode = \"mppi\"").unwrap_err().to_string();
+        assert!(e.contains("weights"), "{e}");
+        let e = Config::from_toml("mode = \"walk\"").unwrap_err().to_string();
+        assert!(e.contains("walk"), "{e}");
+        let e = Config::from_toml("[planner]\nsamples = 0")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("planner.samples"), "{e}");
+        let e = Config::from_toml("[planner]\nprofile = \"fast\"")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("fast"), "{e}");
+        let e = Config::from_toml("[gait]\ntheta = [0.5, 1.5, 0.0]")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("gait.theta"), "{e}");
         let e = Config::from_toml("[stand]\nkp = 10.0\nkp_start = 20.0")
             .unwrap_err()
             .to_string();

@@ -9,8 +9,9 @@ use gaitd_ipc::{Ipc, IpcError, Listener, Notifier, Publisher, Subscriber, Wake};
 use gaitd_schema::validate::{accept, SeqEvent};
 use gaitd_schema::{operator_mode, LowCmd, LowState, Message, OperatorCmd, SeqTracker, Telemetry};
 
-use crate::config::{Clocking, Config};
-use crate::controller::{damping, StandController, TickInput};
+use crate::config::{Clocking, Config, Mode};
+use crate::controller::{damping, enforce_limits, StandController, TickInput};
+use crate::learned::Learned;
 use crate::stats::LoopStats;
 use crate::timer::{monotonic_ns, Schedule, TickTimes};
 
@@ -55,12 +56,20 @@ pub struct ControlLoop {
     cfg: Config,
     ports: Ports,
     controller: StandController,
+    /// The policy or planner (every mode but `stand`).
+    learned: Option<Learned>,
+    /// A learned controller is driving the robot.
+    walking: bool,
     ws: Workspace,
+    /// Allocation counts when counting started (after the first tick with a state).
+    allocs_at_start: (u64, u64),
+    counting: bool,
 }
 
 impl ControlLoop {
     /// Opens every service (a schema mismatch fails here, at start-up) and allocates all state.
-    pub fn new(cfg: Config, ipc: &Ipc) -> Result<Self, IpcError> {
+    /// `learned` is required by every mode but `stand` (see `Learned::new`).
+    pub fn new(cfg: Config, ipc: &Ipc, learned: Option<Learned>) -> Result<Self, IpcError> {
         let session = gaitd_ipc::new_session_id();
         let ports = Ports {
             state_sub: ipc.subscriber()?,
@@ -85,12 +94,23 @@ impl ControlLoop {
             prev_wake_ns: now,
         };
         let controller = StandController::new(&cfg);
-        Ok(ControlLoop {
+        let mut this = ControlLoop {
             cfg,
             ports,
             controller,
+            learned,
+            walking: false,
             ws,
-        })
+            allocs_at_start: (0, 0),
+            counting: false,
+        };
+        // The first publish on a thread sets up its sample-handle pool (gaitd-ipc): do it
+        // here, with a damping command (what the first tick sends anyway) and an empty
+        // telemetry sample.
+        damping(&mut this.ws.cmd, this.cfg.damping_kd);
+        this.ports.cmd_pub.publish(&mut this.ws.cmd)?;
+        this.ports.telemetry_pub.publish(&mut this.ws.telemetry)?;
+        Ok(this)
     }
 
     pub fn stats(&self) -> &LoopStats {
@@ -104,6 +124,28 @@ impl ControlLoop {
         self.ws.stats.started_ns = start;
         self.ws.stats.last_ns = start;
         let end_ns = limits.max_duration.map(|d| start + d.as_nanos() as u64);
+        let result = self.run_loop(shutdown, limits, start, end_ns);
+        crate::alloc_count::arm(false);
+        self.update_alloc_stats();
+        result
+    }
+
+    fn update_alloc_stats(&mut self) {
+        if !self.counting {
+            return;
+        }
+        let (a, f) = crate::alloc_count::counts();
+        self.ws.stats.loop_allocations = a - self.allocs_at_start.0;
+        self.ws.stats.loop_frees = f - self.allocs_at_start.1;
+    }
+
+    fn run_loop(
+        &mut self,
+        shutdown: &AtomicBool,
+        limits: RunLimits,
+        start: u64,
+        end_ns: Option<u64>,
+    ) -> Result<(), IpcError> {
         let done = |ws: &Workspace| {
             shutdown.load(Ordering::Relaxed)
                 || limits.max_ticks.is_some_and(|n| ws.stats.ticks >= n)
@@ -176,6 +218,7 @@ impl ControlLoop {
         self.receive_operator();
         let ws = &mut self.ws;
         let have_state = ws.have_state();
+
         if have_state && ws.stale_ticks > 0 {
             ws.stats.stale_state_ticks += 1;
         }
@@ -185,6 +228,51 @@ impl ControlLoop {
             operator_mode: ws.operator.mode,
         };
         self.controller.tick(&input, &mut ws.cmd);
+        let stand_code = self.controller.state_code();
+        let mut planned = false;
+        if let Some(l) = self.learned.as_mut() {
+            use gaitd_schema::controller_state as cs;
+            let healthy = have_state && matches!(stand_code, cs::STANDING | cs::STANDING_UP);
+            if healthy {
+                l.observe(&ws.state, &ws.operator);
+                let plan_deadline = if period_ns > 0 {
+                    deadline_ns + period_ns - self.cfg.plan_margin_us as u64 * 1000
+                } else {
+                    0
+                };
+                match self.cfg.mode {
+                    Mode::Shadow => {
+                        l.plan(plan_deadline, true);
+                        planned = true;
+                    }
+                    Mode::Mppi | Mode::Policy => {
+                        let walk = ws.operator.mode == gaitd_schema::operator_mode::WALK
+                            && (stand_code == cs::STANDING || self.walking);
+                        if walk {
+                            let a = if self.cfg.mode == Mode::Mppi {
+                                planned = true;
+                                l.plan(plan_deadline, true)
+                            } else {
+                                l.policy()
+                            };
+                            l.command(&a, &mut ws.cmd);
+                            enforce_limits(&mut ws.cmd, self.cfg.damping_kd);
+                            self.walking = true;
+                        } else if self.walking {
+                            // Back to standing: rise again from wherever walking left the legs.
+                            self.walking = false;
+                            self.controller.resume_from(&ws.state);
+                            self.controller.tick(&input, &mut ws.cmd);
+                        }
+                    }
+                    Mode::Stand => {}
+                }
+                l.sent(&ws.cmd);
+            } else if self.walking || ws.stale_ticks == self.cfg.stale_ticks_to_damp {
+                self.walking = false;
+                l.reset();
+            }
+        }
         ws.cmd.state_seq = if have_state { ws.state.header.seq } else { 0 };
         self.ports.cmd_pub.publish(&mut ws.cmd)?;
         self.ports.cmd_ready.notify()?;
@@ -206,10 +294,47 @@ impl ControlLoop {
         }
         .fill(t);
         t.plan_ns = 0;
+        t.plan_iterations = 0;
+        t.plan_fallback = 0;
+        if let Some(l) = &self.learned {
+            t.gait = l.gait();
+            t.gait_freq_hz = l.freq_hz();
+            t.plan_action = l.report.action;
+            if planned {
+                let r = &l.report;
+                t.plan_ns = r.plan_ns as i64;
+                t.plan_iterations = r.iterations;
+                t.plan_fallback = r.fallback;
+                t.plan_best_return = if r.best_return.is_finite() {
+                    r.best_return
+                } else {
+                    0.0
+                };
+                t.plan_mean_return = if r.elite_return.is_finite() {
+                    r.elite_return
+                } else {
+                    0.0
+                };
+                LoopStats::record(&mut ws.stats.plan, r.plan_ns as i64);
+                if r.fallback != 0 {
+                    ws.stats.plan_fallbacks += 1;
+                }
+            }
+        }
+        let (allocs, frees) = crate::alloc_count::counts();
+        t.loop_allocations = if self.counting {
+            (allocs + frees).saturating_sub(self.allocs_at_start.0 + self.allocs_at_start.1) as u32
+        } else {
+            0
+        };
         t.missed_deadlines = ws.stats.missed_deadlines;
         t.stale_state_ticks = ws.stats.stale_state_ticks;
         t.rejects = ws.stats.rejects;
-        t.controller_state = self.controller.state_code();
+        t.controller_state = if self.walking {
+            gaitd_schema::controller_state::WALKING
+        } else {
+            self.controller.state_code()
+        };
         // Telemetry is best effort: a full or missing profiler never stops the loop.
         let _ = self.ports.telemetry_pub.publish(t);
 
@@ -227,6 +352,13 @@ impl ControlLoop {
         st.ticks += 1;
         st.last_ns = sent_ns;
         ws.prev_wake_ns = woke_ns;
+        // Count from the end of the first tick with a state: its publishes connected every
+        // peer that was up (iceoryx2 allocates when it connects a new port, never per message).
+        if have_state && !self.counting {
+            self.counting = true;
+            self.allocs_at_start = crate::alloc_count::counts();
+            crate::alloc_count::arm(true);
+        }
         Ok(())
     }
 

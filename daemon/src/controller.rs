@@ -83,6 +83,16 @@ impl StandController {
         &self.target_q
     }
 
+    /// Rise again from the measured pose (after another controller drove the robot).
+    pub fn resume_from(&mut self, state: &LowState) {
+        if matches!(self.phase, Phase::Standing | Phase::Rising { .. }) {
+            self.phase = Phase::Rising {
+                start_q: state.q,
+                elapsed_s: 0.0,
+            };
+        }
+    }
+
     /// The [`controller_state`] code of the current phase.
     pub fn state_code(&self) -> u32 {
         match self.phase {

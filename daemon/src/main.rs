@@ -1,7 +1,7 @@
 //! `gaitd`: the control daemon.
 //!
-//! Exit codes: 0 clean stop (signal or run limit), 1 runtime failure, 2 bad command line or
-//! config, 3 IPC set-up failure (including a schema mismatch with a peer).
+//! Exit codes: 0 clean stop (signal or run limit), 1 runtime failure, 2 bad command line,
+//! config or weights, 3 IPC set-up failure (including a schema mismatch with a peer).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -10,16 +10,21 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use clap::Parser;
-use gaitd::config::{Clocking, Config};
+use gaitd::config::{Clocking, Config, Mode};
 use gaitd::control_loop::{ControlLoop, RunLimits};
+use gaitd::learned::Learned;
+
+// Counts heap operations inside the control loop (reported in the summary and telemetry).
+#[global_allocator]
+static ALLOC: gaitd::alloc_count::CountingAlloc = gaitd::alloc_count::CountingAlloc;
 
 #[derive(Parser, Debug)]
 #[command(
     name = "gaitd",
     version,
     about = "Real-time Go1 control daemon",
-    after_help = "Exit codes: 0 clean stop (signal or run limit), 1 runtime failure, 2 bad command line or \
-                  config, 3 shared-memory set-up failure (a schema mismatch with a peer included)."
+    after_help = "Exit codes: 0 clean stop (signal or run limit), 1 runtime failure, 2 bad command line, \
+                  config or weights, 3 shared-memory set-up failure (a schema mismatch with a peer included)."
 )]
 struct Cli {
     /// Config file (TOML); defaults apply to every missing field.
@@ -37,6 +42,15 @@ struct Cli {
     /// Stop after this many ticks.
     #[arg(long)]
     max_ticks: Option<u64>,
+    /// Override the config's mode: stand, policy, mppi or shadow.
+    #[arg(long, value_parser = ["stand", "policy", "mppi", "shadow"])]
+    mode: Option<String>,
+    /// Override the config's weights directory.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Override the config's planner profile (paper or realtime).
+    #[arg(long)]
+    profile: Option<String>,
 }
 
 fn main() -> ExitCode {
@@ -61,6 +75,39 @@ fn main() -> ExitCode {
     if cli.lockstep {
         cfg.clocking = Clocking::Lockstep;
     }
+    if let Some(m) = &cli.mode {
+        cfg.mode = match m.as_str() {
+            "policy" => Mode::Policy,
+            "mppi" => Mode::Mppi,
+            "shadow" => Mode::Shadow,
+            _ => Mode::Stand,
+        };
+    }
+    if let Some(w) = &cli.weights {
+        cfg.weights = Some(w.clone());
+    }
+    if let Some(p) = &cli.profile {
+        cfg.planner.profile = Some(p.clone());
+    }
+    if let Err(e) = cfg.validate() {
+        tracing::error!("{e}");
+        return ExitCode::from(2);
+    }
+    let learned = match (&cfg.weights, cfg.mode.needs_weights()) {
+        (Some(dir), true) => {
+            let loaded = gaitd_weights::load(dir)
+                .map_err(|e| format!("cannot use weights {}: {e}", dir.display()))
+                .and_then(|d| Learned::new(&cfg, &d).map_err(|e| format!("weights {}: {e}", dir.display())));
+            match loaded {
+                Ok(l) => Some(l),
+                Err(e) => {
+                    tracing::error!("{e}");
+                    return ExitCode::from(2);
+                }
+            }
+        }
+        _ => None,
+    };
     if let Some(d) = cli.duration {
         if !(d.is_finite() && d > 0.0) {
             tracing::error!("--duration must be a positive number of seconds, got {d}");
@@ -88,7 +135,19 @@ fn main() -> ExitCode {
             return ExitCode::from(3);
         }
     };
-    let mut control = match ControlLoop::new(cfg.clone(), &ipc) {
+    let planner = learned.as_ref().map(|l| {
+        let c = l.model().config();
+        format!(
+            "{} (H {} N {} M {} Mπ {}, kernel {})",
+            c.profile,
+            c.horizon,
+            c.iterations,
+            c.samples,
+            c.policy_samples,
+            l.model().kernel().name()
+        )
+    });
+    let mut control = match ControlLoop::new(cfg.clone(), &ipc, learned) {
         Ok(c) => c,
         Err(e) => {
             tracing::error!("{e}");
@@ -100,6 +159,8 @@ fn main() -> ExitCode {
         clocking = ?cfg.clocking,
         rate_hz = cfg.rate_hz,
         stand_height_m = cfg.stand.height_m,
+        mode = ?cfg.mode,
+        planner = planner.as_deref().unwrap_or("none"),
         "gaitd running"
     );
     let result = control.run(&shutdown, limits);

@@ -20,6 +20,12 @@ pub struct LoopStats {
     pub compute: Histogram<u64>,
     pub state_to_cmd: Histogram<u64>,
     pub period: Histogram<u64>,
+    pub plan: Histogram<u64>,
+    /// Ticks whose plan fell back to the warm-start action (deadline or invalid returns).
+    pub plan_fallbacks: u64,
+    /// Heap allocations and frees inside the loop (counted by `alloc_count`).
+    pub loop_allocations: u64,
+    pub loop_frees: u64,
 }
 
 fn histogram() -> Histogram<u64> {
@@ -40,6 +46,10 @@ impl LoopStats {
             compute: histogram(),
             state_to_cmd: histogram(),
             period: histogram(),
+            plan: histogram(),
+            plan_fallbacks: 0,
+            loop_allocations: 0,
+            loop_frees: 0,
         }
     }
 
@@ -77,6 +87,7 @@ impl LoopStats {
             ("compute", &self.compute),
             ("state → command", &self.state_to_cmd),
             ("tick period", &self.period),
+            ("plan", &self.plan),
         ] {
             if h.is_empty() {
                 continue;
@@ -93,6 +104,14 @@ impl LoopStats {
                 h.len()
             );
         }
+        if !self.plan.is_empty() {
+            let _ = writeln!(s, "  plan fallbacks {}", self.plan_fallbacks);
+        }
+        let _ = writeln!(
+            s,
+            "  allocations in loop {}  frees in loop {}",
+            self.loop_allocations, self.loop_frees
+        );
         let _ = writeln!(s, "  rejected messages: {}", RejectCounts(&self.rejects));
         s
     }

@@ -205,9 +205,15 @@ message! {
         /// Planner: best return and the return of the chosen plan.
         pub plan_best_return: f32,
         pub plan_mean_return: f32,
-        /// 1 when this tick fell back to the warm-start action.
+        /// Why this tick used the warm-start action: 0 it did not, 1 the plan would have
+        /// missed its deadline, 2 no finite return, 3 a non-finite observation.
         pub plan_fallback: u32,
-        pub _pad: u32,
+        /// Heap allocations and frees made inside the loop since it started (0 is the
+        /// contract; counted by the daemon's allocator).
+        pub loop_allocations: u32,
+        /// The planner's action this tick (the weights' action space), also in shadow mode
+        /// where the stand controller's command is the one sent.
+        pub plan_action: [f32; NUM_JOINTS],
     }
 }
 
@@ -340,7 +346,8 @@ mod zeroed {
             plan_best_return: 0.0,
             plan_mean_return: 0.0,
             plan_fallback: 0,
-            _pad: 0,
+            loop_allocations: 0,
+            plan_action: [0.0; NUM_JOINTS],
         }
     }
 }

@@ -385,6 +385,7 @@ impl Validate for Telemetry {
     fn validate(&self) -> Result<(), Reject> {
         validate_header(&self.header, MessageKind::Telemetry)?;
         finite("gait", &self.gait)?;
+        finite("plan_action", &self.plan_action)?;
         Ok(())
     }
 }

@@ -3,6 +3,16 @@
 //! schema gets a clear error when it connects instead of reading garbage.
 //!
 //! Ports are not `Send` (an iceoryx2 property): create them on the thread that uses them.
+//!
+//! # No allocation per tick
+//!
+//! A control loop's per-tick calls — [`Publisher::publish`] / [`Publisher::send_raw`],
+//! [`Notifier::notify`], [`Subscriber::try_recv`], [`Listener::drain`] / [`Listener::wait`] —
+//! do not allocate once warm (the first few calls fill free lists; connecting a new peer may
+//! still allocate). With plain `ipc::Service` every publish allocated and freed one `Rc`
+//! (iceoryx2 wraps each loaned sample in one); the ports here use [`RtService`], the same
+//! service with a recycled handle, so publishing does not. The details, with the iceoryx2
+//! source locations, are in [`rt_service`]. The test `tests/no_alloc.rs` counts allocations.
 
 use std::fmt;
 use std::time::Duration;
@@ -15,6 +25,9 @@ use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 
 pub use iceoryx2;
+
+pub mod rt_service;
+pub use rt_service::RtService;
 
 /// The default service-name prefix; tests and parallel set-ups pick their own.
 pub const DEFAULT_PREFIX: &str = "gaitd";
@@ -128,7 +141,7 @@ impl std::error::Error for IpcError {}
 
 /// A process's connection: one iceoryx2 node and the service-name prefix.
 pub struct Ipc {
-    node: Node<ipc::Service>,
+    node: Node<RtService>,
     prefix: String,
 }
 
@@ -151,7 +164,7 @@ impl Ipc {
         let node = NodeBuilder::new()
             .name(&name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
+            .create::<RtService>()
             .map_err(|e| IpcError::Iceoryx {
                 what: "creating node".into(),
                 service: node_name.into(),
@@ -170,7 +183,8 @@ impl Ipc {
         &self.prefix
     }
 
-    pub fn node(&self) -> &Node<ipc::Service> {
+    /// The node; it speaks [`RtService`], which interoperates with `ipc::Service` peers.
+    pub fn node(&self) -> &Node<RtService> {
         &self.node
     }
 
@@ -199,7 +213,7 @@ impl Ipc {
 
     fn open_pubsub<M: Message + ZeroCopySend + fmt::Debug>(
         &self,
-    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, M, ()>, IpcError>
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<RtService, M, ()>, IpcError>
     {
         let topic = Topic::of(M::KIND);
         let name = self.service_name(topic.name())?;
@@ -256,7 +270,7 @@ impl Ipc {
     fn open_event(
         &self,
         wake: Wake,
-    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<RtService>, IpcError> {
         let name = self.service_name(wake.name())?;
         self.node
             .service_builder(&name)
@@ -372,7 +386,7 @@ pub fn new_session_id() -> u64 {
 }
 
 pub struct Publisher<M: Message + ZeroCopySend + fmt::Debug> {
-    port: iceoryx2::port::publisher::Publisher<ipc::Service, M, ()>,
+    port: iceoryx2::port::publisher::Publisher<RtService, M, ()>,
     session: u64,
     seq: u64,
 }
@@ -415,7 +429,7 @@ impl<M: Message + ZeroCopySend + fmt::Debug> Publisher<M> {
 }
 
 pub struct Subscriber<M: Message + ZeroCopySend + fmt::Debug> {
-    port: iceoryx2::port::subscriber::Subscriber<ipc::Service, M, ()>,
+    port: iceoryx2::port::subscriber::Subscriber<RtService, M, ()>,
 }
 
 impl<M: Message + ZeroCopySend + fmt::Debug> Subscriber<M> {
@@ -434,7 +448,7 @@ impl<M: Message + ZeroCopySend + fmt::Debug> Subscriber<M> {
 }
 
 pub struct Notifier {
-    port: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    port: iceoryx2::port::notifier::Notifier<RtService>,
 }
 
 impl Notifier {
@@ -448,7 +462,7 @@ impl Notifier {
 }
 
 pub struct Listener {
-    port: iceoryx2::port::listener::Listener<ipc::Service>,
+    port: iceoryx2::port::listener::Listener<RtService>,
 }
 
 impl Listener {
@@ -562,6 +576,46 @@ mod tests {
         };
         let err = pubsub_error(&name, e);
         assert!(matches!(err, IpcError::SchemaMismatch { .. }), "{err:?}");
+    }
+
+    /// Our ports use `RtService`; a peer on plain `ipc::Service` (as a simulator or tool that
+    /// uses iceoryx2 directly would) talks to them both ways.
+    #[test]
+    fn plain_ipc_service_peers_interoperate() {
+        let p = prefix("interop");
+        let ipc = Ipc::new(&p, "t").unwrap();
+        let plain = NodeBuilder::new().create::<ipc::Service>().unwrap();
+        let mut publ = ipc.publisher::<LowState>(5).unwrap();
+        let service = plain
+            .service_builder(&ServiceName::new(&format!("{p}/low_state")).unwrap())
+            .publish_subscribe::<LowState>()
+            .open_with_attributes(&Ipc::verifier())
+            .unwrap();
+        let plain_sub = service.subscriber_builder().create().unwrap();
+        let mut m = LowState::empty(0);
+        m.q[0] = 1.25;
+        let seq = publ.publish(&mut m).unwrap();
+        let got = plain_sub.receive().unwrap().expect("a sample");
+        assert_eq!((got.q[0], got.header.seq, got.header.session), (1.25, seq, 5));
+
+        let ours = ipc.subscriber::<LowState>().unwrap();
+        let plain_pub = service.publisher_builder().create().unwrap();
+        m.q[0] = 2.5;
+        plain_pub.send_copy(m).unwrap();
+        let mut last = None;
+        while let Some(s) = ours.try_recv().unwrap() {
+            last = Some(s);
+        }
+        assert_eq!(last.expect("a sample").q[0], 2.5);
+
+        let listener = ipc.listener(Wake::State).unwrap();
+        let events = plain
+            .service_builder(&ServiceName::new(&format!("{p}/low_state.ready")).unwrap())
+            .event()
+            .open_with_attributes(&Ipc::verifier())
+            .unwrap();
+        events.notifier_builder().create().unwrap().notify().unwrap();
+        assert!(listener.wait(Duration::from_secs(1)).unwrap());
     }
 
     #[test]

@@ -1,0 +1,51 @@
+//! The inner kernels: `y[r][..n_pad] = x[r][..k] · W + b` for `rows` rows. Sizes are checked
+//! once by [`crate::Mlp::forward`]; the kernels index without checks inside their loops.
+
+use crate::{Kernel, PackedLayer};
+
+pub mod glam;
+pub mod scalar;
+#[cfg(target_arch = "x86_64")]
+mod x86;
+
+pub const AVX2_NR: usize = 16;
+pub const AVX512_NR: usize = 32;
+
+/// Dispatches one layer. `y` has room for `rows` rows of stride `ldy ≥ n_pad`.
+/// Returns whether the kernel applied the layer's activation itself.
+// A GEMM's arguments (BLAS has more); a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    kernel: Kernel,
+    layer: &PackedLayer,
+    x: &[f32],
+    ldx: usize,
+    rows: usize,
+    y: &mut [f32],
+    ldy: usize,
+    pack: &mut [f32],
+) -> bool {
+    if rows == 0 {
+        return true;
+    }
+    assert!(ldy >= layer.n_pad && y.len() >= (rows - 1) * ldy + layer.n_pad);
+    assert!(ldx >= layer.k && x.len() >= (rows - 1) * ldx + layer.k);
+    match kernel {
+        Kernel::Scalar => scalar::gemm(layer, x, ldx, rows, y, ldy),
+        Kernel::Glam => glam::gemm(layer, x, ldx, rows, y, ldy),
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `Mlp::new` only builds an Avx2/Avx512 network after checking the CPU has the
+        // features; the sizes were asserted above.
+        Kernel::Avx2 => unsafe { x86::gemm_avx2(layer, x, ldx, rows, y, ldy) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        Kernel::Avx512 => {
+            assert!(pack.len() >= rows * layer.k);
+            unsafe { x86::gemm_avx512(layer, x, ldx, rows, y, ldy, pack) };
+            return true;
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Kernel::Avx2 | Kernel::Avx512 => unreachable!("Mlp::new refuses unavailable kernels"),
+    }
+    false
+}

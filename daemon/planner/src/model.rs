@@ -1,0 +1,970 @@
+//! The planner: an immutable [`Model`] (networks packed for one kernel, normalisation,
+//! config) and a [`Workspace`] holding every buffer one plan touches, allocated by
+//! [`Model::workspace`] at start-up. [`Model::plan`] is Algorithm 1 (see the crate README)
+//! and allocates nothing.
+
+use gaitd_mlp::{Activation as MlpActivation, Kernel, LayerSpec, Mlp, MlpError, Scratch};
+use gaitd_weights::obs::{self, slot, ACTION_DIM as A, GAIT_DIM as G, HISTORY as L, OBS_DIM as O};
+use gaitd_weights::{Activation, Dreamer, Network};
+use rand_core::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+use crate::config::{InitMean, Momentum, OutputMode, PlannerConfig, MAX_HORIZON};
+
+/// Values sampled per step: the joint action and the gait vector.
+pub const D: usize = A + G;
+/// Dynamics and reward input: the normalised observation and the action.
+const IN: usize = O + A;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PlannerError {
+    #[error("planner kernel '{0}' is not available on this CPU")]
+    KernelUnavailable(String),
+    #[error("{network} network: {source}")]
+    Network { network: &'static str, source: MlpError },
+    #[error("weights: {0}")]
+    Weights(String),
+}
+
+/// Why a tick's action is the warm-start action instead of the plan's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fallback {
+    None,
+    /// The next iteration would have finished after the deadline.
+    Deadline,
+    /// Every candidate's return was non-finite (bad weights).
+    InvalidReturns,
+    /// The observation had a non-finite value (the daemon's observation builder prevents it).
+    InvalidInput,
+}
+
+/// Where one plan's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PlanTimings {
+    pub warm_start_ns: u64,
+    pub rollout_ns: u64,
+    pub refit_ns: u64,
+    pub total_ns: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct PlanOutput {
+    /// The action to send, in the weights' action space, clipped.
+    pub action: [f32; A],
+    /// The gait to command next (θ1, θ2, θ3), wrapped to [0, 1).
+    pub gait: [f32; G],
+    pub iterations: u32,
+    pub fallback: Fallback,
+    /// Best candidate return of the last iteration, and the elites' weighted mean.
+    pub best_return: f32,
+    pub elite_return: f32,
+    pub timings: PlanTimings,
+}
+
+/// What one tick gives the planner.
+#[derive(Debug, Clone, Copy)]
+pub struct PlanInput<'a> {
+    /// The current raw observation (already pushed into the workspace history).
+    pub obs: &'a [f32; O],
+    /// The gait clock's global phase in [0, 1).
+    pub clock_phase: f32,
+    /// The gait commanded last tick.
+    pub gait_prev: [f32; G],
+    /// CLOCK_MONOTONIC deadline for the plan, or 0 for none (lockstep, benchmarks).
+    pub deadline_ns: u64,
+}
+
+pub struct Model {
+    cfg: PlannerConfig,
+    kernel: Kernel,
+    /// The whole cloned policy (the reference the factored form below is tested against).
+    policy: Mlp,
+    /// The policy's first layer factored by frame: a history is 30 frames, and W₁·x is the
+    /// sum of one product per frame. `policy_frames` gives all 30 per-frame products of one
+    /// new frame (computed once, when the frame arrives); `policy_tails[k − 1]` applies the
+    /// last k frame blocks to a copy's k predicted frames at warm-start step k; the products
+    /// of the real frames are summed from the ring. Exact by linearity, and each tick streams
+    /// the 2100-input layer once instead of once per step.
+    policy_frames: Mlp,
+    policy_tails: Vec<Mlp>,
+    /// The policy after its first layer.
+    policy_head: Mlp,
+    policy_b1: Vec<f32>,
+    policy_act1: MlpActivation,
+    hidden1: usize,
+    dynamics: Mlp,
+    reward: Mlp,
+    value: Mlp,
+    mean: [f32; O],
+    inv_std: [f32; O],
+    action_clip: f32,
+    dt: f32,
+    /// γ^k for k = 0..=H.
+    discount: heapless::Vec<f32, { MAX_HORIZON + 1 }>,
+}
+
+/// Everything one plan writes, sized once for the model's config.
+pub struct Workspace {
+    rng: Xoshiro256PlusPlus,
+    /// Candidate trajectories `[C][H][D]`: the `M` samples, then the `Mπ` policy copies.
+    xs: Box<[f32]>,
+    returns: Box<[f32]>,
+    order: Box<[u32]>,
+    /// Elite weights exp(T·(R − R_max)).
+    weights: Box<[f32]>,
+    /// Rollout state of a batch: raw predicted observations `[B][O]`.
+    obs: Box<[f32]>,
+    /// Dynamics and reward input `[B][IN]`.
+    inp: Box<[f32]>,
+    /// Value input `[B][O]`.
+    vin: Box<[f32]>,
+    /// Policy copies' predicted frames, normalised, `[Mπ][H][O]`.
+    frames: Box<[f32]>,
+    s_policy: Scratch,
+    /// Per-frame first-layer products of the last `L` frames, a ring `[L][L · hidden]`;
+    /// `z_oldest` is the slot of the oldest frame.
+    zring: Box<[f32]>,
+    z_oldest: usize,
+    s_frames: Scratch,
+    s_tails: Vec<Scratch>,
+    s_head: Scratch,
+    /// First hidden layer of the copies `[Mπ][hidden]`, and its shared part.
+    h1: Box<[f32]>,
+    pre: Box<[f32]>,
+    /// The head's actions `[Mπ][A]`.
+    pol_out: Box<[f32]>,
+    s_dynamics: Scratch,
+    s_reward: Scratch,
+    s_value: Scratch,
+    mu: [[f32; D]; MAX_HORIZON],
+    sigma: [[f32; D]; MAX_HORIZON],
+    prev_mu: [[f32; D]; MAX_HORIZON],
+    have_prev: bool,
+    /// Copy 0's (noise-free) policy actions: the actor-divergence reference.
+    cloned: [[f32; A]; MAX_HORIZON],
+    /// The last `L` normalised observations, oldest first.
+    history: Box<[f32]>,
+    history_len: usize,
+    /// Running means of one warm-start step, one sampled rollout step and one iteration,
+    /// for the deadline checks.
+    step_estimate: Estimate,
+    rollout_estimate: Estimate,
+    iteration_estimate: Estimate,
+}
+
+/// How long the next piece of work will take: a running mean plus half, so one slow
+/// iteration (a pre-emption) does not make every later tick fall back.
+#[derive(Debug, Clone, Copy, Default)]
+struct Estimate {
+    mean_ns: f64,
+}
+
+impl Estimate {
+    fn record(&mut self, ns: u64) {
+        self.mean_ns = if self.mean_ns == 0.0 {
+            ns as f64
+        } else {
+            0.95 * self.mean_ns + 0.05 * ns as f64
+        };
+    }
+
+    /// Whether work started now would end after `deadline_ns` (0: no deadline).
+    fn would_miss(&self, now_ns: u64, deadline_ns: u64) -> bool {
+        deadline_ns > 0 && now_ns as f64 + 1.5 * self.mean_ns > deadline_ns as f64
+    }
+}
+
+fn now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes only into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+fn activation(a: Activation) -> MlpActivation {
+    match a {
+        Activation::Identity => MlpActivation::Identity,
+        Activation::Relu => MlpActivation::Relu,
+        Activation::Elu => MlpActivation::Elu,
+        Activation::Tanh => MlpActivation::Tanh,
+    }
+}
+
+fn pack_layers(
+    name: &'static str,
+    layers: &[gaitd_weights::Layer],
+    kernel: Kernel,
+) -> Result<Mlp, PlannerError> {
+    let specs: Vec<LayerSpec> = layers
+        .iter()
+        .map(|l| LayerSpec {
+            inputs: l.inputs,
+            outputs: l.outputs,
+            activation: activation(l.activation),
+            weight: &l.weight,
+            bias: &l.bias,
+        })
+        .collect();
+    Mlp::new(&specs, kernel).map_err(|source| PlannerError::Network {
+        network: name,
+        source,
+    })
+}
+
+fn pack(name: &'static str, net: &Network, kernel: Kernel) -> Result<Mlp, PlannerError> {
+    pack_layers(name, &net.layers, kernel)
+}
+
+/// One linear layer (no bias, no activation) from a weight matrix.
+fn linear(
+    name: &'static str,
+    inputs: usize,
+    outputs: usize,
+    weight: &[f32],
+    kernel: Kernel,
+) -> Result<Mlp, PlannerError> {
+    let bias = vec![0.0; outputs];
+    let spec = LayerSpec {
+        inputs,
+        outputs,
+        activation: MlpActivation::Identity,
+        weight,
+        bias: &bias,
+    };
+    Mlp::new(&[spec], kernel).map_err(|source| PlannerError::Network {
+        network: name,
+        source,
+    })
+}
+
+impl Model {
+    pub fn new(dreamer: &Dreamer, cfg: PlannerConfig) -> Result<Model, PlannerError> {
+        let kernel = if cfg.kernel == "auto" {
+            Kernel::best()
+        } else {
+            Kernel::from_name(&cfg.kernel)
+                .filter(|k| k.available())
+                .ok_or_else(|| PlannerError::KernelUnavailable(cfg.kernel.clone()))?
+        };
+        let m = &dreamer.manifest;
+        let (mean_v, std_v) = (&m.normalisation.obs_mean, &m.normalisation.obs_std);
+        if mean_v.len() != O || std_v.len() != O {
+            return Err(PlannerError::Weights(format!(
+                "normalisation has {} means and {} deviations, the observation has {O}",
+                mean_v.len(),
+                std_v.len()
+            )));
+        }
+        let mut mean = [0.0; O];
+        let mut inv_std = [0.0; O];
+        for j in 0..O {
+            mean[j] = mean_v[j];
+            inv_std[j] = 1.0 / std_v[j];
+        }
+        let first = &dreamer.policy.layers[0];
+        let hid = first.outputs;
+        if first.inputs != L * O || dreamer.policy.layers.len() < 2 {
+            return Err(PlannerError::Weights(format!(
+                "the policy's first layer takes {} inputs (expected {}) and it has {} layers (at least 2)",
+                first.inputs,
+                L * O,
+                dreamer.policy.layers.len()
+            )));
+        }
+        // Row (t, o) of the per-frame matrix is W₁[o][70t .. 70t + 70].
+        let mut by_frame = vec![0.0; L * hid * O];
+        for t in 0..L {
+            for o in 0..hid {
+                let src = &first.weight[o * L * O + t * O..o * L * O + (t + 1) * O];
+                by_frame[(t * hid + o) * O..(t * hid + o + 1) * O].copy_from_slice(src);
+            }
+        }
+        let policy_frames = linear("policy", O, L * hid, &by_frame, kernel)?;
+        let mut policy_tails = Vec::with_capacity(cfg.horizon);
+        for k in 1..cfg.horizon.max(1) {
+            // The last k frame blocks: columns 70(30 − k) .. 2100.
+            let mut tail = vec![0.0; hid * k * O];
+            for o in 0..hid {
+                let row = &first.weight[o * L * O..(o + 1) * L * O];
+                tail[o * k * O..(o + 1) * k * O].copy_from_slice(&row[(L - k) * O..]);
+            }
+            policy_tails.push(linear("policy", k * O, hid, &tail, kernel)?);
+        }
+        let policy_head = pack_layers("policy", &dreamer.policy.layers[1..], kernel)?;
+        let mut discount = heapless::Vec::new();
+        for k in 0..=cfg.horizon {
+            let _ = discount.push(cfg.gamma.powi(k as i32));
+        }
+        Ok(Model {
+            kernel,
+            policy: pack("policy", &dreamer.policy, kernel)?,
+            policy_frames,
+            policy_tails,
+            policy_head,
+            policy_b1: first.bias.clone(),
+            policy_act1: activation(first.activation),
+            hidden1: hid,
+            dynamics: pack("dynamics", &dreamer.dynamics, kernel)?,
+            reward: pack("reward", &dreamer.reward, kernel)?,
+            value: pack("value", &dreamer.value, kernel)?,
+            mean,
+            inv_std,
+            action_clip: m.control.action_clip,
+            dt: m.control.dt_s as f32,
+            discount,
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &PlannerConfig {
+        &self.cfg
+    }
+
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Multiply-adds of one plan (networks only), for throughput figures.
+    pub fn macs_per_plan(&self) -> u64 {
+        let c = &self.cfg;
+        let (h, m, p, n) = (
+            c.horizon as u64,
+            c.samples as u64,
+            c.policy_samples as u64,
+            c.iterations as u64,
+        );
+        let step = (self.dynamics.macs_per_row() + self.reward.macs_per_row()) as u64;
+        p * h * self.policy.macs_per_row() as u64
+            + (p + n * m) * (h * step + self.value.macs_per_row() as u64)
+    }
+
+    /// Allocates the one workspace the loop reuses.
+    pub fn workspace(&self) -> Workspace {
+        let c = &self.cfg;
+        let (h, m, p) = (c.horizon, c.samples, c.policy_samples);
+        let cands = m + p;
+        let batch = m.max(p);
+        Workspace {
+            rng: Xoshiro256PlusPlus::seed_from_u64(c.seed),
+            xs: vec![0.0; cands * h * D].into_boxed_slice(),
+            returns: vec![0.0; cands].into_boxed_slice(),
+            order: (0..cands as u32).collect(),
+            weights: vec![0.0; cands].into_boxed_slice(),
+            obs: vec![0.0; batch * O].into_boxed_slice(),
+            inp: vec![0.0; batch * IN].into_boxed_slice(),
+            vin: vec![0.0; batch * O].into_boxed_slice(),
+            frames: vec![0.0; p * h * O].into_boxed_slice(),
+            s_policy: self.policy.scratch(1),
+            zring: vec![0.0; L * L * self.hidden1].into_boxed_slice(),
+            z_oldest: 0,
+            s_frames: self.policy_frames.scratch(1),
+            s_tails: self.policy_tails.iter().map(|t| t.scratch(p)).collect(),
+            s_head: self.policy_head.scratch(p),
+            h1: vec![0.0; p * self.hidden1].into_boxed_slice(),
+            pre: vec![0.0; self.hidden1].into_boxed_slice(),
+            pol_out: vec![0.0; p * A].into_boxed_slice(),
+            s_dynamics: self.dynamics.scratch(batch),
+            s_reward: self.reward.scratch(batch),
+            s_value: self.value.scratch(batch),
+            mu: [[0.0; D]; MAX_HORIZON],
+            sigma: [[0.0; D]; MAX_HORIZON],
+            prev_mu: [[0.0; D]; MAX_HORIZON],
+            have_prev: false,
+            cloned: [[0.0; A]; MAX_HORIZON],
+            history: vec![0.0; L * O].into_boxed_slice(),
+            history_len: 0,
+            step_estimate: Estimate::default(),
+            rollout_estimate: Estimate::default(),
+            iteration_estimate: Estimate::default(),
+        }
+    }
+
+    /// Appends the current raw observation to the history (normalised). Until `L` frames
+    /// have arrived the oldest slots repeat the first one.
+    pub fn push_observation(&self, ws: &mut Workspace, o: &[f32; O]) {
+        let h = &mut ws.history;
+        let first = ws.history_len == 0;
+        if first {
+            for f in 0..L {
+                self.normalise(o, &mut h[f * O..(f + 1) * O]);
+            }
+        } else {
+            h.copy_within(O.., 0);
+            self.normalise(o, &mut h[(L - 1) * O..]);
+        }
+        ws.history_len = (ws.history_len + 1).min(L);
+        let zlen = L * self.hidden1;
+        let slot = if first { 0 } else { ws.z_oldest };
+        match self
+            .policy_frames
+            .forward(&ws.history[(L - 1) * O..], O, 1, &mut ws.s_frames)
+        {
+            Ok(z) => ws.zring[slot * zlen..(slot + 1) * zlen].copy_from_slice(z.row(0)),
+            Err(_) => ws.zring[slot * zlen..(slot + 1) * zlen].fill(0.0),
+        }
+        if first {
+            for s in 1..L {
+                ws.zring.copy_within(0..zlen, s * zlen);
+            }
+            ws.z_oldest = 0;
+        } else {
+            ws.z_oldest = (ws.z_oldest + 1) % L;
+        }
+    }
+
+    /// `pre = b₁ + Σ_{t ≤ L−1−k} W₁,t · h_{t+k}`: the first layer's part that the real
+    /// frames contribute at warm-start step `k`.
+    fn shared_first_layer(&self, ws: &mut Workspace, k: usize) {
+        let hid = self.hidden1;
+        ws.pre.copy_from_slice(&self.policy_b1);
+        for t in 0..L - k {
+            let slot = (ws.z_oldest + t + k) % L;
+            let z = &ws.zring[(slot * L + t) * hid..(slot * L + t + 1) * hid];
+            for (p, v) in ws.pre.iter_mut().zip(z) {
+                *p += v;
+            }
+        }
+    }
+
+    /// The first `rows` rows of `h1` (first hidden layer, before its activation) through the
+    /// rest of the policy, into `pol_out`.
+    fn policy_head_rows(&self, ws: &mut Workspace, rows: usize) {
+        let hid = self.hidden1;
+        gaitd_mlp::activate(self.policy_act1, &mut ws.h1, rows, hid, hid);
+        match self.policy_head.forward(&ws.h1, hid, rows, &mut ws.s_head) {
+            Ok(out) => {
+                for r in 0..rows {
+                    ws.pol_out[r * A..(r + 1) * A].copy_from_slice(out.row(r));
+                }
+            }
+            Err(_) => ws.pol_out[..rows * A].fill(f32::NAN),
+        }
+    }
+
+    /// Forgets the history and the previous plan (after the robot was stopped).
+    pub fn reset(&self, ws: &mut Workspace) {
+        ws.history_len = 0;
+        ws.have_prev = false;
+    }
+
+    fn normalise(&self, o: &[f32], out: &mut [f32]) {
+        for j in 0..O {
+            let v = (o[j] - self.mean[j]) * self.inv_std[j];
+            out[j] = if v.is_finite() { v } else { 0.0 };
+        }
+    }
+
+    /// The cloned policy's action for the current history (the `policy` mode's controller).
+    pub fn policy_action(&self, ws: &mut Workspace) -> [f32; A] {
+        let mut a = [0.0; A];
+        self.shared_first_layer(ws, 0);
+        let hid = self.hidden1;
+        ws.h1[..hid].copy_from_slice(&ws.pre);
+        self.policy_head_rows(ws, 1);
+        for (d, s) in a.iter_mut().zip(&ws.pol_out[..A]) {
+            *d = s.clamp(-self.action_clip, self.action_clip);
+        }
+        if !a.iter().all(|v| v.is_finite()) {
+            a = [0.0; A];
+        }
+        a
+    }
+
+    /// The same action through the whole, unfactored policy (tests compare the two).
+    pub fn policy_action_reference(&self, ws: &mut Workspace) -> [f32; A] {
+        let mut a = [0.0; A];
+        if let Ok(out) = self.policy.forward(&ws.history, L * O, 1, &mut ws.s_policy) {
+            for (d, s) in a.iter_mut().zip(out.row(0)) {
+                *d = s.clamp(-self.action_clip, self.action_clip);
+            }
+        }
+        a
+    }
+
+    /// Algorithm 1: one plan from the current observation. Never allocates, never panics on
+    /// bad values (non-finite returns fall back to the warm-start action).
+    pub fn plan(&self, ws: &mut Workspace, input: &PlanInput) -> PlanOutput {
+        let c = &self.cfg;
+        let (h, m, p) = (c.horizon, c.samples, c.policy_samples);
+        let t0 = now_ns();
+        if !input.obs.iter().all(|v| v.is_finite()) {
+            ws.have_prev = false;
+            return PlanOutput {
+                action: self.policy_action(ws),
+                gait: input.gait_prev,
+                iterations: 0,
+                fallback: Fallback::InvalidInput,
+                best_return: f32::NAN,
+                elite_return: f32::NAN,
+                timings: PlanTimings {
+                    total_ns: now_ns() - t0,
+                    ..PlanTimings::default()
+                },
+            };
+        }
+
+        // No time even for the warm start (the tick woke late): send the previous plan's
+        // shifted first action, which is this tick's warm-start mean, and do no work.
+        let shifted = c.init_mean == InitMean::Shifted && ws.have_prev;
+        if shifted && ws.step_estimate.would_miss(t0, input.deadline_ns) {
+            let mut action = [0.0; A];
+            action.copy_from_slice(&ws.prev_mu[0][..A]);
+            let mut gait = [0.0; G];
+            for (i, g) in gait.iter_mut().enumerate() {
+                *g = obs::wrap01(ws.prev_mu[0][A + i]);
+            }
+            for k in 0..h {
+                ws.prev_mu[k] = ws.prev_mu[(k + 1).min(h - 1)];
+            }
+            return PlanOutput {
+                action,
+                gait,
+                iterations: 0,
+                fallback: Fallback::Deadline,
+                best_return: f32::NAN,
+                elite_return: f32::NAN,
+                timings: PlanTimings {
+                    total_ns: now_ns() - t0,
+                    ..PlanTimings::default()
+                },
+            };
+        }
+
+        // 1. Warm start: Mπ policy copies through the dynamics.
+        self.reset_rollout(ws, input, m, p);
+        let mut fallback = Fallback::None;
+        for k in 0..h {
+            let step_start = now_ns();
+            // Step 0 always runs: its copy-0 action is the fallback.
+            if k > 0 && ws.step_estimate.would_miss(step_start, input.deadline_ns) {
+                fallback = Fallback::Deadline;
+                break;
+            }
+            // First hidden layer: the real frames' part (shared), plus at k > 0 each copy's
+            // predicted frames through the last k blocks of W₁.
+            self.shared_first_layer(ws, k);
+            let hid = self.hidden1;
+            let rows = if k == 0 { 1 } else { p };
+            if k == 0 {
+                ws.h1[..hid].copy_from_slice(&ws.pre);
+            } else if let Ok(tail) =
+                self.policy_tails[k - 1].forward(&ws.frames, h * O, p, &mut ws.s_tails[k - 1])
+            {
+                for copy in 0..p {
+                    let row = &mut ws.h1[copy * hid..(copy + 1) * hid];
+                    for ((v, t), s) in row.iter_mut().zip(tail.row(copy)).zip(ws.pre.iter()) {
+                        *v = t + s;
+                    }
+                }
+            }
+            self.policy_head_rows(ws, rows);
+            for copy in 0..p {
+                let r = if k == 0 { 0 } else { copy };
+                let x = ((m + copy) * h + k) * D;
+                for j in 0..A {
+                    let noise = if copy > 0 && k > 0 {
+                        c.sigma_policy * Distribution::<f32>::sample(&StandardNormal, &mut ws.rng)
+                    } else {
+                        0.0
+                    };
+                    let a = ws.pol_out[r * A + j] + noise;
+                    ws.xs[x + j] = if a.is_finite() {
+                        a.clamp(-self.action_clip, self.action_clip)
+                    } else {
+                        0.0
+                    };
+                }
+                ws.xs[x + A..x + D].copy_from_slice(&input.gait_prev);
+            }
+            let x0 = ((m) * h + k) * D;
+            ws.cloned[k].copy_from_slice(&ws.xs[x0..x0 + A]);
+            self.step(ws, input, m, p, k);
+            for copy in 0..p {
+                let (o_row, f) = (copy * O, (copy * h + k) * O);
+                for j in 0..O {
+                    ws.frames[f + j] = (ws.obs[o_row + j] - self.mean[j]) * self.inv_std[j];
+                }
+            }
+            ws.step_estimate.record(now_ns() - step_start);
+        }
+        if fallback == Fallback::None {
+            self.terminal(ws, m, p);
+        }
+        let t1 = now_ns();
+
+        // 2. The initial distribution. Its first action is the warm-start action a tick falls
+        // back to when the plan cannot finish in time.
+        let from_policy = !shifted;
+        for k in 0..h {
+            if from_policy {
+                ws.mu[k][..A].copy_from_slice(&ws.cloned[k]);
+                ws.mu[k][A..].copy_from_slice(&input.gait_prev);
+            } else {
+                ws.mu[k] = ws.prev_mu[k];
+            }
+            for d in 0..D {
+                ws.sigma[k][d] = if d < A {
+                    c.sigma_init_action
+                } else {
+                    c.sigma_init_gait
+                };
+            }
+        }
+
+        let mut warm_action = [0.0; A];
+        warm_action.copy_from_slice(&ws.mu[0][..A]);
+        let mut warm_gait = [0.0; G];
+        for (i, g) in warm_gait.iter_mut().enumerate() {
+            *g = obs::wrap01(ws.mu[0][A + i]);
+        }
+
+        // 3–5. Iterations: sample, roll out, refit with momentum.
+        let mut timings = PlanTimings {
+            warm_start_ns: t1 - t0,
+            ..PlanTimings::default()
+        };
+        let mut iterations = 0;
+        let (mut best, mut elite_mean) = (f32::NAN, f32::NAN);
+        for _ in 0..c.iterations {
+            if fallback != Fallback::None {
+                break;
+            }
+            let start = now_ns();
+            if ws.iteration_estimate.would_miss(start, input.deadline_ns) {
+                fallback = Fallback::Deadline;
+                break;
+            }
+            self.sample(ws, m);
+            self.reset_rollout(ws, input, 0, m);
+            for k in 0..h {
+                // A pre-empted or slowed iteration must not carry the tick past its deadline:
+                // check before every step, not only every iteration.
+                let t = now_ns();
+                if ws.rollout_estimate.would_miss(t, input.deadline_ns) {
+                    fallback = Fallback::Deadline;
+                    break;
+                }
+                self.step(ws, input, 0, m, k);
+                ws.rollout_estimate.record(now_ns() - t);
+            }
+            if fallback != Fallback::None {
+                break;
+            }
+            self.terminal(ws, 0, m);
+            let rolled = now_ns();
+            let Some((b, e)) = self.refit(ws) else {
+                fallback = Fallback::InvalidReturns;
+                break;
+            };
+            (best, elite_mean) = (b, e);
+            let done = now_ns();
+            timings.rollout_ns += rolled - start;
+            timings.refit_ns += done - rolled;
+            iterations += 1;
+            ws.iteration_estimate.record(done - start);
+        }
+
+        // 6. Output, and the shifted mean for the next tick.
+        let (action, gait) = if fallback == Fallback::None {
+            let mut a = [0.0; A];
+            for (j, v) in a.iter_mut().enumerate() {
+                let x = match c.output {
+                    OutputMode::Mean => ws.mu[0][j],
+                    OutputMode::Sample => {
+                        ws.mu[0][j]
+                            + ws.sigma[0][j] * Distribution::<f32>::sample(&StandardNormal, &mut ws.rng)
+                    }
+                };
+                *v = x.clamp(-self.action_clip, self.action_clip);
+            }
+            let mut g = [0.0; G];
+            for (i, v) in g.iter_mut().enumerate() {
+                *v = obs::wrap01(ws.mu[0][A + i]);
+            }
+            (a, g)
+        } else {
+            (warm_action, warm_gait)
+        };
+        for k in 0..h {
+            ws.prev_mu[k] = ws.mu[(k + 1).min(h - 1)];
+        }
+        ws.have_prev = fallback == Fallback::None;
+        timings.total_ns = now_ns() - t0;
+        PlanOutput {
+            action,
+            gait,
+            iterations,
+            fallback,
+            best_return: best,
+            elite_return: elite_mean,
+            timings,
+        }
+    }
+
+    /// Every batch row starts at the current observation; candidate returns start at 0.
+    fn reset_rollout(&self, ws: &mut Workspace, input: &PlanInput, first: usize, rows: usize) {
+        for b in 0..rows {
+            ws.obs[b * O..(b + 1) * O].copy_from_slice(input.obs);
+        }
+        ws.returns[first..first + rows].fill(0.0);
+    }
+
+    /// Sample `M` trajectories from N(μ, σ): actions clipped, gaits wrapped.
+    fn sample(&self, ws: &mut Workspace, m: usize) {
+        let h = self.cfg.horizon;
+        for j in 0..m {
+            for k in 0..h {
+                let x = &mut ws.xs[(j * h + k) * D..(j * h + k + 1) * D];
+                for (d, xd) in x.iter_mut().enumerate() {
+                    let e: f32 = StandardNormal.sample(&mut ws.rng);
+                    let v = ws.mu[k][d] + ws.sigma[k][d] * e;
+                    *xd = if d < A {
+                        v.clamp(-self.action_clip, self.action_clip)
+                    } else {
+                        obs::wrap01(v)
+                    };
+                }
+            }
+        }
+    }
+
+    /// One step `k` for batch rows `0..rows`, which are candidates `first..first + rows`:
+    /// ground the step's gait, run dynamics and reward, add the discounted reward and the two
+    /// deployment terms, advance the observations and ground the known slots.
+    fn step(&self, ws: &mut Workspace, input: &PlanInput, first: usize, rows: usize, k: usize) {
+        let c = &self.cfg;
+        let h = c.horizon;
+        let freq = input.obs[slot::GAIT_FREQ.start];
+        let phase = obs::wrap01(input.clock_phase + freq * self.dt * k as f32);
+        for b in 0..rows {
+            let x = &ws.xs[((first + b) * h + k) * D..((first + b) * h + k + 1) * D];
+            let o = &mut ws.obs[b * O..(b + 1) * O];
+            let g = [x[A], x[A + 1], x[A + 2]];
+            o[slot::GAIT].copy_from_slice(&g);
+            obs::set_clock(o, phase, g);
+            let inp = &mut ws.inp[b * IN..(b + 1) * IN];
+            for j in 0..O {
+                inp[j] = (o[j] - self.mean[j]) * self.inv_std[j];
+            }
+            inp[O..].copy_from_slice(&x[..A]);
+        }
+        let Workspace {
+            inp,
+            s_dynamics,
+            s_reward,
+            obs,
+            xs,
+            returns,
+            cloned,
+            ..
+        } = ws;
+        let (Ok(delta), Ok(rew)) = (
+            self.dynamics.forward(inp, IN, rows, s_dynamics),
+            self.reward.forward(inp, IN, rows, s_reward),
+        ) else {
+            returns[first..first + rows].fill(f32::NAN);
+            return;
+        };
+        let discount = self.discount[k];
+        let al = &c.alphas;
+        for b in 0..rows {
+            let cand = first + b;
+            let x = &xs[(cand * h + k) * D..(cand * h + k + 1) * D];
+            let r = rew.row(b);
+            let learned = al[0] * r[0] + al[1] * r[1] + al[2] * r[2] + al[3] * r[3];
+            let mut divergence = 0.0;
+            for j in 0..A {
+                let d = x[j] - cloned[k][j];
+                divergence += d * d;
+            }
+            let mut gait_change = 0.0;
+            for i in 0..G {
+                let before = if k == 0 {
+                    input.gait_prev[i]
+                } else {
+                    xs[(cand * h + k - 1) * D + A + i]
+                };
+                let d = obs::wrap_half(x[A + i] - before);
+                gait_change += d * d;
+            }
+            returns[cand] += discount * (learned - al[4] * divergence - al[5] * gait_change);
+
+            let o = &mut obs[b * O..(b + 1) * O];
+            for (v, dv) in o.iter_mut().zip(delta.row(b)) {
+                *v += dv;
+            }
+            for s in [slot::COMMAND, slot::GAIT_FREQ, slot::GAIT_DUTY] {
+                o[s.clone()].copy_from_slice(&input.obs[s]);
+            }
+            if k == 0 {
+                o[slot::LAST_ACTION].copy_from_slice(&input.obs[slot::ACTION]);
+            } else {
+                let prev = &xs[(cand * h + k - 1) * D..(cand * h + k - 1) * D + A];
+                o[slot::LAST_ACTION].copy_from_slice(prev);
+            }
+            o[slot::ACTION].copy_from_slice(&x[..A]);
+        }
+    }
+
+    /// Adds γ^H·V(n(ô_H)) to candidates `first..first + rows`.
+    fn terminal(&self, ws: &mut Workspace, first: usize, rows: usize) {
+        for b in 0..rows {
+            for j in 0..O {
+                ws.vin[b * O + j] = (ws.obs[b * O + j] - self.mean[j]) * self.inv_std[j];
+            }
+        }
+        let discount = self.discount[self.cfg.horizon];
+        match self.value.forward(&ws.vin, O, rows, &mut ws.s_value) {
+            Ok(v) => {
+                for b in 0..rows {
+                    ws.returns[first + b] += discount * v.row(b)[0];
+                }
+            }
+            Err(_) => ws.returns[first..first + rows].fill(f32::NAN),
+        }
+    }
+
+    /// Top elites, softmax weights, weighted fit, clamp, momentum. Returns (best, elite mean)
+    /// or None when no candidate has a finite return.
+    fn refit(&self, ws: &mut Workspace) -> Option<(f32, f32)> {
+        let c = &self.cfg;
+        let h = c.horizon;
+        let cands = c.candidates();
+        for r in ws.returns.iter_mut() {
+            if !r.is_finite() {
+                *r = f32::NEG_INFINITY;
+            }
+        }
+        for (i, o) in ws.order.iter_mut().enumerate() {
+            *o = i as u32;
+        }
+        let returns = &ws.returns;
+        let k_el = c.elites.min(cands);
+        ws.order.select_nth_unstable_by(k_el - 1, |a, b| {
+            returns[*b as usize].total_cmp(&returns[*a as usize])
+        });
+        let elites = &ws.order[..k_el];
+        let best = elites
+            .iter()
+            .map(|&e| returns[e as usize])
+            .fold(f32::NEG_INFINITY, f32::max);
+        if !best.is_finite() {
+            return None;
+        }
+        let mut total = 0.0;
+        let mut elite_mean = 0.0;
+        for (w, &e) in ws.weights.iter_mut().zip(elites) {
+            *w = (c.temperature * (returns[e as usize] - best)).exp();
+            total += *w;
+            elite_mean += *w * returns[e as usize];
+        }
+        elite_mean /= total;
+        let weights = &ws.weights[..k_el];
+        let beta = c.momentum_beta;
+        for k in 0..h {
+            for d in 0..D {
+                let at = |e: u32| ws.xs[(e as usize * h + k) * D + d];
+                let reference = ws.mu[k][d];
+                // Gait values live on the circle: fit deviations from the previous mean.
+                let dev = |e: u32| {
+                    if d < A {
+                        at(e) - reference
+                    } else {
+                        obs::wrap_half(at(e) - reference)
+                    }
+                };
+                let mut mean_dev = 0.0;
+                for (&e, &w) in elites.iter().zip(weights) {
+                    mean_dev += w * dev(e);
+                }
+                mean_dev /= total;
+                let mut var = 0.0;
+                for (&e, &w) in elites.iter().zip(weights) {
+                    let q = dev(e) - mean_dev;
+                    var += w * q * q;
+                }
+                let fit_mu = reference + mean_dev;
+                let fit_sigma = (var / total).sqrt().clamp(c.sigma_min, c.sigma_max);
+                let (mu, sigma) = (&mut ws.mu[k][d], &mut ws.sigma[k][d]);
+                match c.momentum {
+                    Momentum::NewFit => {
+                        *mu = beta * fit_mu + (1.0 - beta) * *mu;
+                        *sigma = beta * fit_sigma + (1.0 - beta) * *sigma;
+                    }
+                    Momentum::Previous => {
+                        *mu = beta * *mu + (1.0 - beta) * fit_mu;
+                        *sigma = beta * *sigma + (1.0 - beta) * fit_sigma;
+                    }
+                }
+                if d >= A {
+                    *mu = obs::wrap01(*mu);
+                }
+            }
+        }
+        Some((best, elite_mean))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_warm_start_step_matches_the_whole_policy_on_the_shifted_history() {
+        let d = gaitd_weights::random(11, &[64, 32]).unwrap();
+        let cfg = PlannerConfig {
+            horizon: 5,
+            iterations: 1,
+            samples: 8,
+            policy_samples: 3,
+            elites: 4,
+            // Noise-free copies, so every copy is checked exactly.
+            sigma_policy: 0.0,
+            ..PlannerConfig::paper()
+        };
+        let model = Model::new(&d, cfg).unwrap();
+        let mut ws = model.workspace();
+        let mut o = [0.0; O];
+        o[slot::PROJECTED_GRAVITY][2] = -1.0;
+        o[slot::GAIT_FREQ.start] = 3.0;
+        for i in 0..33 {
+            o[slot::JOINT_POS][i % 12] = 0.1 * (i % 5) as f32;
+            model.push_observation(&mut ws, &o);
+        }
+        let input = PlanInput {
+            obs: &o,
+            clock_phase: 0.3,
+            gait_prev: [0.5, 0.0, 0.0],
+            deadline_ns: 0,
+        };
+        model.plan(&mut ws, &input);
+        let (h, m, p) = (5, 8, 3);
+        let mut x = vec![0.0; L * O];
+        for copy in 0..p {
+            for k in 0..h {
+                // The copy's input at step k: real frames k.., then its k predicted frames.
+                x[..(L - k) * O].copy_from_slice(&ws.history[k * O..]);
+                x[(L - k) * O..].copy_from_slice(&ws.frames[copy * h * O..(copy * h + k) * O]);
+                let mut s = model.policy.scratch(1);
+                let want = model
+                    .policy
+                    .forward(&x, L * O, 1, &mut s)
+                    .unwrap()
+                    .row(0)
+                    .to_vec();
+                let got = &ws.xs[((m + copy) * h + k) * D..((m + copy) * h + k) * D + A];
+                for (g, w) in got.iter().zip(&want) {
+                    let w = w.clamp(-model.action_clip, model.action_clip);
+                    assert!(
+                        (g - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                        "copy {copy} step {k}: {got:?} vs {want:?}"
+                    );
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,323 @@
+//! The planner against random weights of the paper's shapes and against hand-made networks
+//! whose optimum is known.
+
+use gaitd_planner::{Fallback, Model, Momentum, OutputMode, PlanInput, PlannerConfig};
+use gaitd_weights::obs::{slot, ACTION_DIM, OBS_DIM};
+use gaitd_weights::{Activation, Dreamer, Layer, Network};
+
+fn observation() -> [f32; OBS_DIM] {
+    let mut o = [0.0; OBS_DIM];
+    o[slot::PROJECTED_GRAVITY][2] = -1.0;
+    o[slot::GAIT].copy_from_slice(&[0.5, 0.0, 0.0]);
+    o[slot::GAIT_FREQ.start] = 3.0;
+    o[slot::GAIT_DUTY.start] = 0.5;
+    o
+}
+
+fn small() -> PlannerConfig {
+    PlannerConfig {
+        horizon: 4,
+        iterations: 3,
+        samples: 64,
+        policy_samples: 8,
+        elites: 16,
+        ..PlannerConfig::paper()
+    }
+}
+
+fn input(o: &[f32; OBS_DIM]) -> PlanInput<'_> {
+    PlanInput {
+        obs: o,
+        clock_phase: 0.25,
+        gait_prev: [0.5, 0.0, 0.0],
+        deadline_ns: 0,
+    }
+}
+
+fn run(model: &Model, ticks: usize) -> Vec<([f32; ACTION_DIM], [f32; 3])> {
+    let mut ws = model.workspace();
+    let o = observation();
+    (0..ticks)
+        .map(|_| {
+            model.push_observation(&mut ws, &o);
+            let out = model.plan(&mut ws, &input(&o));
+            (out.action, out.gait)
+        })
+        .collect()
+}
+
+#[test]
+fn the_same_seed_gives_the_same_plans_and_another_seed_does_not() {
+    let d = gaitd_weights::random(3, &[256, 128]).unwrap();
+    let model = Model::new(&d, small()).unwrap();
+    let a = run(&model, 5);
+    assert_eq!(a, run(&model, 5));
+    let other = Model::new(&d, PlannerConfig { seed: 2, ..small() }).unwrap();
+    assert_ne!(a, run(&other, 5));
+}
+
+#[test]
+fn every_kernel_gives_the_same_plan() {
+    let d = gaitd_weights::random(4, &[256, 128]).unwrap();
+    let plans: Vec<_> = ["glam", "avx2", "avx512"]
+        .into_iter()
+        .filter(|k| gaitd_mlp::Kernel::from_name(k).unwrap().available())
+        .map(|k| {
+            run(
+                &Model::new(
+                    &d,
+                    PlannerConfig {
+                        kernel: k.into(),
+                        ..small()
+                    },
+                )
+                .unwrap(),
+                3,
+            )
+        })
+        .collect();
+    for p in &plans[1..] {
+        assert_eq!(p, &plans[0]);
+    }
+}
+
+#[test]
+fn the_paper_profile_plans_with_finite_outputs() {
+    let d = gaitd_weights::random(5, &[256, 128]).unwrap();
+    let model = Model::new(&d, PlannerConfig::paper()).unwrap();
+    let mut ws = model.workspace();
+    let o = observation();
+    model.push_observation(&mut ws, &o);
+    let out = model.plan(&mut ws, &input(&o));
+    assert_eq!(out.iterations, 6);
+    assert_eq!(out.fallback, Fallback::None);
+    assert!(out.action.iter().all(|a| a.is_finite() && a.abs() <= 10.0));
+    assert!(out.gait.iter().all(|g| (0.0..1.0).contains(g)));
+    assert!(out.best_return >= out.elite_return);
+    let t = out.timings;
+    assert!(t.total_ns >= t.warm_start_ns + t.rollout_ns + t.refit_ns);
+}
+
+#[test]
+fn the_factored_first_policy_layer_equals_the_whole_policy() {
+    let d = gaitd_weights::random(9, &[256, 128]).unwrap();
+    let model = Model::new(&d, small()).unwrap();
+    let mut ws = model.workspace();
+    for i in 0..45 {
+        let mut o = observation();
+        for (j, v) in o[slot::JOINT_POS].iter_mut().enumerate() {
+            *v = ((i * 7 + j) % 11) as f32 * 0.05 - 0.25;
+        }
+        o[slot::JOINT_VEL][i % 12] = 1.5;
+        model.push_observation(&mut ws, &o);
+        let fast = model.policy_action(&mut ws);
+        let reference = model.policy_action_reference(&mut ws);
+        for (a, b) in fast.iter().zip(&reference) {
+            assert!(
+                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                "frame {i}: {fast:?} vs {reference:?}"
+            );
+        }
+    }
+    // A fresh history (after reset) starts again from one repeated frame.
+    model.reset(&mut ws);
+    let o = observation();
+    model.push_observation(&mut ws, &o);
+    let (a, b) = (
+        model.policy_action(&mut ws),
+        model.policy_action_reference(&mut ws),
+    );
+    assert!(a
+        .iter()
+        .zip(&b)
+        .all(|(x, y)| (x - y).abs() <= 1e-4 * (1.0 + y.abs())));
+}
+
+#[test]
+fn a_plan_past_its_deadline_falls_back_to_the_policy_action() {
+    let d = gaitd_weights::random(6, &[256, 128]).unwrap();
+    let model = Model::new(&d, small()).unwrap();
+    let mut ws = model.workspace();
+    let o = observation();
+    model.push_observation(&mut ws, &o);
+    let mut inp = input(&o);
+    inp.deadline_ns = 1;
+    let out = model.plan(&mut ws, &inp);
+    assert_eq!(out.fallback, Fallback::Deadline);
+    assert_eq!(out.iterations, 0);
+    assert_eq!(out.action, model.policy_action(&mut ws));
+    assert_eq!(out.gait, [0.5, 0.0, 0.0]);
+}
+
+#[test]
+fn a_tick_with_no_time_left_sends_the_previous_plans_next_action_at_once() {
+    let d = gaitd_weights::random(6, &[256, 128]).unwrap();
+    let model = Model::new(
+        &d,
+        PlannerConfig {
+            output: OutputMode::Mean,
+            ..small()
+        },
+    )
+    .unwrap();
+    let mut ws = model.workspace();
+    let o = observation();
+    model.push_observation(&mut ws, &o);
+    let first = model.plan(&mut ws, &input(&o));
+    assert_eq!(first.fallback, Fallback::None);
+    model.push_observation(&mut ws, &o);
+    let mut inp = input(&o);
+    inp.deadline_ns = 1;
+    let late = model.plan(&mut ws, &inp);
+    assert_eq!(late.fallback, Fallback::Deadline);
+    assert_eq!(late.iterations, 0);
+    assert_eq!(late.timings.warm_start_ns, 0, "no work was done");
+    assert!(late.action.iter().all(|a| a.is_finite()));
+    assert_ne!(
+        late.action, first.action,
+        "the shifted plan's second step, not its first"
+    );
+}
+
+#[test]
+fn garbage_observations_give_a_finite_fallback_not_a_panic() {
+    let d = gaitd_weights::random(7, &[64, 32]).unwrap();
+    let model = Model::new(&d, small()).unwrap();
+    let mut ws = model.workspace();
+    for bad in [f32::NAN, f32::INFINITY, 1e30] {
+        let mut o = observation();
+        o[slot::JOINT_VEL].fill(bad);
+        model.push_observation(&mut ws, &o);
+        let out = model.plan(&mut ws, &input(&o));
+        assert!(
+            out.action.iter().all(|a| a.is_finite()),
+            "{bad}: {:?}",
+            out.action
+        );
+        assert!(out.gait.iter().all(|g| g.is_finite()));
+        assert_eq!(
+            out.fallback,
+            if bad.is_finite() {
+                Fallback::None
+            } else {
+                Fallback::InvalidInput
+            }
+        );
+    }
+}
+
+fn dense(inputs: usize, outputs: usize, weight: Vec<f32>) -> Layer {
+    Layer {
+        inputs,
+        outputs,
+        activation: Activation::Identity,
+        weight,
+        bias: vec![0.0; outputs],
+    }
+}
+
+/// Zero dynamics, value and policy; the reward's velocity term is `w·a + c·θ1`, which the
+/// actor divergence (α5) and gait continuity (α6) turn into a known optimum.
+fn linear_dreamer(w: &[f32; ACTION_DIM], c: f32) -> Dreamer {
+    let mut d = gaitd_weights::random(8, &[8]).unwrap();
+    let zero = |name: &str, i: usize, o: usize| Network {
+        name: name.into(),
+        layers: vec![dense(i, 1, vec![0.0; i]), dense(1, o, vec![0.0; o])],
+    };
+    d.policy = zero("policy", 30 * OBS_DIM, ACTION_DIM);
+    d.dynamics = zero("dynamics", OBS_DIM + ACTION_DIM, OBS_DIM);
+    d.value = zero("value", OBS_DIM, 1);
+    let mut first = vec![0.0; OBS_DIM + ACTION_DIM];
+    first[OBS_DIM..].copy_from_slice(w);
+    // Normalisation is identity in random weights, so the gait slot reads θ1 directly.
+    first[slot::GAIT.start] = c;
+    d.reward = Network {
+        name: "reward".into(),
+        layers: vec![
+            dense(OBS_DIM + ACTION_DIM, 1, first),
+            dense(1, 4, vec![1.0, 0.0, 0.0, 0.0]),
+        ],
+    };
+    d
+}
+
+#[test]
+fn mppi_finds_the_optimum_of_a_known_reward() {
+    // Per step: w·a − α5‖a‖² is maximal at a = w/(2·α5).
+    let mut w = [0.0; ACTION_DIM];
+    w[0] = 0.6;
+    w[4] = -0.4;
+    let d = linear_dreamer(&w, 0.0);
+    let cfg = PlannerConfig {
+        alphas: [1.0, 0.0, 0.0, 0.0, 0.5, 1.0],
+        output: OutputMode::Mean,
+        iterations: 12,
+        samples: 256,
+        elites: 32,
+        ..small()
+    };
+    let model = Model::new(&d, cfg).unwrap();
+    let (a, g) = *run(&model, 3).last().unwrap();
+    for j in 0..ACTION_DIM {
+        assert!((a[j] - w[j]).abs() < 0.1, "a[{j}] = {} want {}", a[j], w[j]);
+    }
+    // Nothing rewards a gait change, and continuity penalises one: the gait stays.
+    for (gi, want) in g.iter().zip([0.5, 0.0, 0.0]) {
+        assert!(
+            gaitd_weights::obs::wrap_half(gi - want).abs() < 0.05,
+            "gait {g:?}"
+        );
+    }
+}
+
+#[test]
+fn a_reward_on_the_gait_moves_the_gait_and_continuity_limits_it() {
+    let d = linear_dreamer(&[0.0; ACTION_DIM], 0.5);
+    let base = PlannerConfig {
+        alphas: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        output: OutputMode::Mean,
+        iterations: 8,
+        samples: 256,
+        elites: 32,
+        ..small()
+    };
+    let free = run(&Model::new(&d, base.clone()).unwrap(), 1)[0].1;
+    let stiff = run(
+        &Model::new(
+            &d,
+            PlannerConfig {
+                alphas: [1.0, 0.0, 0.0, 0.0, 0.0, 50.0],
+                ..base
+            },
+        )
+        .unwrap(),
+        1,
+    )[0]
+    .1;
+    let moved = |g: [f32; 3]| gaitd_weights::obs::wrap_half(g[0] - 0.5);
+    assert!(moved(free) > 0.02, "free {free:?}");
+    assert!(moved(stiff) < moved(free), "stiff {stiff:?} free {free:?}");
+    assert!(moved(stiff) >= -0.01);
+}
+
+#[test]
+fn the_momentum_convention_decides_which_side_beta_weights() {
+    let mut w = [0.0; ACTION_DIM];
+    w[0] = 0.6;
+    let d = linear_dreamer(&w, 0.0);
+    let cfg = |momentum| PlannerConfig {
+        alphas: [1.0, 0.0, 0.0, 0.0, 0.5, 0.0],
+        output: OutputMode::Mean,
+        momentum_beta: 1.0,
+        momentum,
+        iterations: 12,
+        samples: 256,
+        elites: 32,
+        ..small()
+    };
+    // β = 1 with "previous" keeps the initial mean (the zero policy) exactly.
+    let kept = run(&Model::new(&d, cfg(Momentum::Previous)).unwrap(), 1)[0].0;
+    assert_eq!(kept, [0.0; ACTION_DIM]);
+    let moved = run(&Model::new(&d, cfg(Momentum::NewFit)).unwrap(), 1)[0].0;
+    assert!(moved[0] > 0.2, "{moved:?}");
+}

@@ -1,0 +1,314 @@
+//! The learned controllers: observation → planner (or cloned policy) → action → LowCmd.
+//! Built once at start-up from the weights and the planner config; `tick` allocates nothing.
+//!
+//! Data flow per tick: LowState + operator command + the gait clock → observation (layout in
+//! `gaitd_weights::obs`) → history → `policy` (cloned policy, fixed gait) or `mppi`
+//! (Algorithm 1, gait chosen by the plan) → action in the weights' action space →
+//! `q_des = q_nominal + scale·a` under the weights' Kp and Kd.
+
+use gaitd_planner::{Fallback, Model, PlanInput, PlanOutput, PlannerConfig, Workspace};
+use gaitd_schema::{motor_mode, LowCmd, LowState, OperatorCmd, NUM_JOINTS};
+use gaitd_weights::obs::{self, ObsInputs, ACTION_DIM, GAIT_DIM, OBS_DIM};
+use gaitd_weights::Dreamer;
+
+use crate::config::{Config, Mode};
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnedError {
+    #[error("weights: {0}")]
+    Weights(#[from] gaitd_weights::WeightsError),
+    #[error("planner: {0}")]
+    Planner(#[from] gaitd_planner::PlannerError),
+    #[error("planner config: {0}")]
+    Config(#[from] gaitd_planner::ConfigError),
+    #[error("weights predict steps of {weights_dt} s but the daemon ticks every {tick_dt} s (rate_hz); train for this rate or change rate_hz")]
+    Rate { weights_dt: f64, tick_dt: f64 },
+}
+
+/// What the last tick's plan produced, for telemetry.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PlanReport {
+    pub plan_ns: u64,
+    pub iterations: u32,
+    /// [`Fallback`] as the telemetry code (0 none, 1 deadline, 2 invalid returns, 3 input).
+    pub fallback: u32,
+    pub best_return: f32,
+    pub elite_return: f32,
+    pub action: [f32; ACTION_DIM],
+}
+
+pub struct Learned {
+    model: Model,
+    ws: Workspace,
+    mode: Mode,
+    q_nominal: [f32; NUM_JOINTS],
+    scale: [f32; NUM_JOINTS],
+    kp: f32,
+    kd: f32,
+    clip: f32,
+    dt: f32,
+    /// The gait in force (θ) and the gait clock.
+    gait: [f32; GAIT_DIM],
+    default_gait: [f32; GAIT_DIM],
+    freq_hz: f32,
+    duty: f32,
+    clock: f32,
+    /// The last two actions sent, in the action space.
+    action: [f32; ACTION_DIM],
+    last_action: [f32; ACTION_DIM],
+    obs: [f32; OBS_DIM],
+    pub report: PlanReport,
+}
+
+fn fallback_code(f: Fallback) -> u32 {
+    match f {
+        Fallback::None => 0,
+        Fallback::Deadline => 1,
+        Fallback::InvalidReturns => 2,
+        Fallback::InvalidInput => 3,
+    }
+}
+
+impl Learned {
+    /// Loads and checks everything a learned mode needs; every problem is an error here,
+    /// never in the loop.
+    pub fn new(cfg: &Config, dreamer: &Dreamer) -> Result<Learned, LearnedError> {
+        let planner = PlannerConfig::from_section(&cfg.planner)?;
+        let c = &dreamer.manifest.control;
+        let tick_dt = 1.0 / cfg.rate_hz;
+        if ((c.dt_s - tick_dt) / tick_dt).abs() > 1e-3 {
+            return Err(LearnedError::Rate {
+                weights_dt: c.dt_s,
+                tick_dt,
+            });
+        }
+        let model = Model::new(dreamer, planner)?;
+        let ws = model.workspace();
+        let mut q_nominal = [0.0; NUM_JOINTS];
+        let mut scale = [0.0; NUM_JOINTS];
+        q_nominal.copy_from_slice(&c.q_nominal);
+        scale.copy_from_slice(&c.action_scale);
+        Ok(Learned {
+            model,
+            ws,
+            mode: cfg.mode,
+            q_nominal,
+            scale,
+            kp: c.kp,
+            kd: c.kd,
+            clip: c.action_clip,
+            dt: tick_dt as f32,
+            gait: cfg.gait.theta,
+            default_gait: cfg.gait.theta,
+            freq_hz: cfg.gait.freq_hz,
+            duty: cfg.gait.duty,
+            clock: 0.0,
+            action: [0.0; ACTION_DIM],
+            last_action: [0.0; ACTION_DIM],
+            obs: [0.0; OBS_DIM],
+            report: PlanReport::default(),
+        })
+    }
+
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    pub fn gait(&self) -> [f32; GAIT_DIM] {
+        self.gait
+    }
+
+    pub fn freq_hz(&self) -> f32 {
+        self.freq_hz
+    }
+
+    /// Builds this tick's observation and appends it to the history. The operator may fix
+    /// the gait (always obeyed in `policy` mode, the plan's starting gait in `mppi`).
+    pub fn observe(&mut self, state: &LowState, op: &OperatorCmd) {
+        if op.fixed_gait == 1 {
+            self.gait = op.gait;
+            if op.gait_freq_hz > 0.0 {
+                self.freq_hz = op.gait_freq_hz;
+            }
+        } else if self.mode == Mode::Policy {
+            self.gait = self.default_gait;
+        }
+        self.clock = obs::wrap01(self.clock + self.freq_hz * self.dt);
+        obs::build(
+            &mut self.obs,
+            &ObsInputs {
+                q: &state.q,
+                dq: &state.dq,
+                imu_quat: state.imu_quat,
+                gyro: state.imu_gyro,
+                command: [op.vx, op.vy, op.yaw_rate],
+                gait: self.gait,
+                gait_freq_hz: self.freq_hz,
+                gait_duty: self.duty,
+                clock_phase: self.clock,
+                q_nominal: &self.q_nominal,
+                action: &self.action,
+                last_action: &self.last_action,
+            },
+        );
+        self.model.push_observation(&mut self.ws, &self.obs);
+    }
+
+    /// One plan (modes `mppi` and `shadow`). `deadline_ns` 0 means none. In `mppi` the plan's
+    /// gait becomes the gait in force.
+    pub fn plan(&mut self, deadline_ns: u64, adopt_gait: bool) -> [f32; ACTION_DIM] {
+        let out: PlanOutput = self.model.plan(
+            &mut self.ws,
+            &PlanInput {
+                obs: &self.obs,
+                clock_phase: self.clock,
+                gait_prev: self.gait,
+                deadline_ns,
+            },
+        );
+        if adopt_gait {
+            self.gait = out.gait;
+        }
+        self.report = PlanReport {
+            plan_ns: out.timings.total_ns,
+            iterations: out.iterations,
+            fallback: fallback_code(out.fallback),
+            best_return: out.best_return,
+            elite_return: out.elite_return,
+            action: out.action,
+        };
+        out.action
+    }
+
+    /// The cloned policy's action (mode `policy`).
+    pub fn policy(&mut self) -> [f32; ACTION_DIM] {
+        let a = self.model.policy_action(&mut self.ws);
+        self.report = PlanReport {
+            action: a,
+            ..PlanReport::default()
+        };
+        a
+    }
+
+    /// Writes the motor command of `action` (clipped; a non-finite value means nominal).
+    pub fn command(&self, action: &[f32; ACTION_DIM], out: &mut LowCmd) {
+        for (j, &a) in action.iter().enumerate() {
+            let a = if a.is_finite() {
+                a.clamp(-self.clip, self.clip)
+            } else {
+                0.0
+            };
+            out.q_des[j] = self.q_nominal[j] + self.scale[j] * a;
+        }
+        out.mode = [motor_mode::SERVO; NUM_JOINTS];
+        out.dq_des = [0.0; NUM_JOINTS];
+        out.kp = [self.kp; NUM_JOINTS];
+        out.kd = [self.kd; NUM_JOINTS];
+        out.tau_ff = [0.0; NUM_JOINTS];
+    }
+
+    /// Records what was actually sent, in the action space (the next observation's action
+    /// slots). A damping or stand command is mapped back through the action space.
+    pub fn sent(&mut self, cmd: &LowCmd) {
+        self.last_action = self.action;
+        for j in 0..NUM_JOINTS {
+            let a = if cmd.mode[j] == motor_mode::SERVO {
+                (cmd.q_des[j] - self.q_nominal[j]) / self.scale[j]
+            } else {
+                0.0
+            };
+            self.action[j] = if a.is_finite() {
+                a.clamp(-self.clip, self.clip)
+            } else {
+                0.0
+            };
+        }
+    }
+
+    /// Forget the history and the previous plan (after the robot stopped walking).
+    pub fn reset(&mut self) {
+        self.model.reset(&mut self.ws);
+        self.action = [0.0; ACTION_DIM];
+        self.last_action = [0.0; ACTION_DIM];
+        self.gait = self.default_gait;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gaitd_schema::{Message, Validate};
+
+    fn learned(mode: Mode) -> Learned {
+        let cfg = Config {
+            mode,
+            planner: gaitd_planner::PlannerSection {
+                samples: Some(16),
+                ..Default::default()
+            },
+            ..Config::default()
+        };
+        Learned::new(&cfg, &gaitd_weights::random(1, &[32, 16]).unwrap()).unwrap()
+    }
+
+    fn standing() -> LowState {
+        let mut s = LowState::empty(1);
+        s.q = [0.0, 0.9, -1.8, 0.0, 0.9, -1.8, 0.0, 0.9, -1.8, 0.0, 0.9, -1.8];
+        s.imu_quat = [1.0, 0.0, 0.0, 0.0];
+        s
+    }
+
+    #[test]
+    fn actions_map_to_valid_commands_and_back() {
+        let l = learned(Mode::Mppi);
+        let mut cmd = LowCmd::empty(1);
+        let mut a = [0.0; ACTION_DIM];
+        a[1] = 1.0;
+        a[2] = f32::NAN;
+        a[4] = 1e9;
+        l.command(&a, &mut cmd);
+        cmd.validate().unwrap();
+        assert!((cmd.q_des[1] - (0.8 + 0.25)).abs() < 1e-6);
+        assert_eq!(cmd.q_des[2], -1.5, "a NaN action means the nominal pose");
+        let mut l = l;
+        l.sent(&cmd);
+        assert!((l.action[1] - 1.0).abs() < 1e-5);
+        assert_eq!(l.action[4], 10.0);
+    }
+
+    #[test]
+    fn mppi_plans_and_adopts_the_gait_policy_keeps_the_fixed_one() {
+        let mut l = learned(Mode::Mppi);
+        let op = OperatorCmd::empty(1);
+        for _ in 0..5 {
+            l.observe(&standing(), &op);
+            let a = l.plan(0, true);
+            assert!(a.iter().all(|v| v.is_finite()));
+        }
+        assert!(l.report.iterations > 0);
+        assert!(l.gait().iter().all(|g| (0.0..1.0).contains(g)));
+
+        let mut p = learned(Mode::Policy);
+        let mut op = OperatorCmd::empty(1);
+        op.fixed_gait = 1;
+        op.gait = [0.0, 0.0, 0.0];
+        op.gait_freq_hz = 2.0;
+        p.observe(&standing(), &op);
+        let a = p.policy();
+        assert!(a.iter().all(|v| v.is_finite()));
+        assert_eq!(p.gait(), [0.0, 0.0, 0.0]);
+        assert_eq!(p.freq_hz(), 2.0);
+    }
+
+    #[test]
+    fn weights_for_another_rate_are_refused() {
+        let cfg = Config {
+            rate_hz: 200.0,
+            ..Config::default()
+        };
+        let e = Learned::new(&cfg, &gaitd_weights::random(1, &[8]).unwrap())
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("rate_hz"), "{e}");
+    }
+}

@@ -1,0 +1,279 @@
+//! End-to-end: the daemon with the planner (random weights of the paper's shapes) against the
+//! real simulator process, its allocation count over 10 000 ticks, and bad weights.
+
+use std::path::Path;
+use std::time::Duration;
+
+use gaitd_e2e::{unique_prefix, Output, Proc, Scratch};
+
+fn scenario(name: &str) -> String {
+    gaitd_e2e::workspace_root()
+        .join("sim/scenarios")
+        .join(name)
+        .display()
+        .to_string()
+}
+
+fn random_weights(dir: &Path) {
+    gaitd_weights::write_random(dir, 1, &gaitd_weights::PAPER_HIDDEN).unwrap();
+}
+
+/// Random weights of the paper's shapes in the test's scratch directory; returns their path.
+fn weights_in(dir: &Scratch) -> String {
+    let w = dir.path("weights");
+    random_weights(&w);
+    w.display().to_string()
+}
+
+/// The value after `key` in the daemon's summary (e.g. "allocations in loop").
+fn summary_value(out: &Output, key: &str) -> f64 {
+    let line = out
+        .stdout
+        .lines()
+        .find(|l| l.contains(key))
+        .unwrap_or_else(|| panic!("no '{key}' in the summary:\n{}", out.stdout));
+    let rest = &line[line.find(key).unwrap() + key.len()..];
+    rest.split_whitespace()
+        .next()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("bad '{key}' line: {line}"))
+}
+
+/// Runs the simulator and the daemon in lockstep; the daemon stops after `ticks`.
+fn lockstep(
+    test: &str,
+    scenario_file: &str,
+    sim_s: &str,
+    daemon_args: &[&str],
+    ticks: u64,
+) -> (Output, Output) {
+    let prefix = unique_prefix(test);
+    let sim = Proc::spawn(
+        "gaitd-sim",
+        &[
+            "--lockstep",
+            "--prefix",
+            &prefix,
+            "--scenario",
+            &scenario(scenario_file),
+            "--duration",
+            sim_s,
+        ],
+    );
+    let ticks = ticks.to_string();
+    let mut args = vec!["--lockstep", "--prefix", &prefix, "--max-ticks", &ticks];
+    args.extend_from_slice(daemon_args);
+    let daemon = Proc::spawn("gaitd", &args);
+    let d = daemon.wait(Duration::from_secs(300));
+    sim.signal(libc::SIGTERM);
+    let s = sim.wait(Duration::from_secs(20));
+    (d, s)
+}
+
+#[test]
+fn the_shadow_loop_plans_10000_ticks_against_the_simulator_without_allocating() {
+    let _serial = gaitd_e2e::exclusive();
+    let dir = Scratch::new("shadow10k");
+    let w = weights_in(&dir);
+    let (d, _sim) = lockstep(
+        "shadow10k",
+        "stand.toml",
+        "60",
+        &["--mode", "shadow", "--weights", &w],
+        10_000,
+    );
+    d.assert_success();
+    assert_eq!(summary_value(&d, "ticks"), 10_000.0, "{}", d.stdout);
+    // Every tick planned (the plan histogram counts them) and no tick fell back.
+    let plan_line = d
+        .stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("plan "))
+        .unwrap();
+    assert!(plan_line.trim_end().ends_with("10000"), "{plan_line}");
+    assert_eq!(summary_value(&d, "plan fallbacks"), 0.0);
+    assert_eq!(summary_value(&d, "allocations in loop"), 0.0, "{}", d.stdout);
+    assert_eq!(summary_value(&d, "frees in loop"), 0.0, "{}", d.stdout);
+}
+
+#[test]
+fn mppi_mode_drives_the_robot_on_walk_and_stays_allocation_free() {
+    let _serial = gaitd_e2e::exclusive();
+    let dir = Scratch::new("mppiwalk");
+    let w = weights_in(&dir);
+    // walk_push: stand until 4 s, then WALK. Random weights do not walk; the point is that
+    // the planner drives the loop, every command passes the simulator's validation, and the
+    // loop stays allocation-free.
+    let (d, sim) = lockstep(
+        "mppiwalk",
+        "walk_push.toml",
+        "30",
+        &["--mode", "mppi", "--weights", &w],
+        2_300,
+    );
+    d.assert_success();
+    let plan_line = d
+        .stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("plan "))
+        .unwrap();
+    let planned: f64 = plan_line.split_whitespace().last().unwrap().parse().unwrap();
+    assert!(
+        planned > 500.0,
+        "the planner ran only {planned} ticks:\n{}",
+        d.stdout
+    );
+    assert_eq!(summary_value(&d, "allocations in loop"), 0.0, "{}", d.stdout);
+    assert!(sim.stdout.contains("rejected: none"), "{}", sim.stdout);
+}
+
+#[test]
+fn the_paper_profile_plans_in_lockstep() {
+    let _serial = gaitd_e2e::exclusive();
+    let dir = Scratch::new("paperlock");
+    let w = weights_in(&dir);
+    let (d, _sim) = lockstep(
+        "paperlock",
+        "stand.toml",
+        "30",
+        &["--mode", "shadow", "--weights", &w, "--profile", "paper"],
+        60,
+    );
+    d.assert_success();
+    assert!(d.stderr.contains("paper (H 6 N 6 M 500 Mπ 30"), "{}", d.stderr);
+    assert_eq!(summary_value(&d, "plan fallbacks"), 0.0, "{}", d.stdout);
+    assert_eq!(summary_value(&d, "allocations in loop"), 0.0, "{}", d.stdout);
+}
+
+/// Rewrites one tensor of a weights directory through `edit`, keeping the manifest's size.
+fn edit_tensor(dir: &Path, name: &str, edit: impl Fn(&mut Vec<f32>, &mut Vec<usize>)) {
+    use safetensors::tensor::{Dtype, TensorView};
+    let file = dir.join("dreamer.safetensors");
+    let bytes = std::fs::read(&file).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (n, t) in st.tensors() {
+        let mut shape = t.shape().to_vec();
+        let mut data = t.data().to_vec();
+        if n == name {
+            let mut v: Vec<f32> = data
+                .chunks(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect();
+            edit(&mut v, &mut shape);
+            data = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        }
+        owned.push((n, shape, data));
+    }
+    let views: Vec<(String, TensorView)> = owned
+        .iter()
+        .map(|(n, s, d)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), d).unwrap()))
+        .collect();
+    let out = safetensors::serialize(views, None).unwrap();
+    let manifest = dir.join("manifest.toml");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    let text = text
+        .lines()
+        .map(|l| {
+            if l.starts_with("tensors_bytes") {
+                format!("tensors_bytes = {}", out.len())
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    std::fs::write(&manifest, text).unwrap();
+    std::fs::write(&file, out).unwrap();
+}
+
+#[test]
+fn bad_weights_are_refused_at_start_up_each_with_its_own_error() {
+    let dir = Scratch::new("badweights");
+    type Break = Box<dyn Fn(&Path)>;
+    let cases: Vec<(&str, Break, &str)> = vec![
+        (
+            "shape",
+            Box::new(|d: &Path| {
+                edit_tensor(d, "dynamics.1.weight", |v, s| {
+                    v.truncate(v.len() - 256);
+                    s[0] -= 1;
+                })
+            }),
+            "dynamics.1.weight",
+        ),
+        (
+            "layout",
+            Box::new(|d: &Path| {
+                let m = d.join("manifest.toml");
+                let t = std::fs::read_to_string(&m).unwrap();
+                let h = format!("{:#018x}", gaitd_weights::obs::OBS_LAYOUT_HASH);
+                assert!(t.contains(&h), "manifest lacks {h}");
+                std::fs::write(&m, t.replace(&h, "0x0123456789abcdef")).unwrap();
+            }),
+            "observation layout",
+        ),
+        (
+            "nan",
+            Box::new(|d: &Path| edit_tensor(d, "reward.0.weight", |v, _| v[77] = f32::NAN)),
+            "reward.0.weight",
+        ),
+        (
+            "truncated",
+            Box::new(|d: &Path| {
+                let f = d.join("dreamer.safetensors");
+                let b = std::fs::read(&f).unwrap();
+                std::fs::write(&f, &b[..b.len() / 2]).unwrap();
+            }),
+            "truncated",
+        ),
+    ];
+    let mut messages = Vec::new();
+    for (name, break_it, expect) in &cases {
+        let w = dir.path(name);
+        random_weights(&w);
+        break_it(&w);
+        let ws = w.display().to_string();
+        let prefix = unique_prefix(name);
+        let d = Proc::spawn(
+            "gaitd",
+            &[
+                "--lockstep",
+                "--prefix",
+                &prefix,
+                "--mode",
+                "shadow",
+                "--weights",
+                &ws,
+            ],
+        )
+        .wait(Duration::from_secs(30));
+        assert_eq!(d.status.and_then(|s| s.code()), Some(2), "{name}: {d:?}");
+        assert!(
+            d.stderr.contains(expect),
+            "{name}: expected '{expect}' in\n{}",
+            d.stderr
+        );
+        messages.push(d.stderr.lines().last().unwrap_or_default().to_string());
+    }
+    // Four different problems, four different messages.
+    for i in 0..messages.len() {
+        for j in i + 1..messages.len() {
+            assert_ne!(messages[i], messages[j]);
+        }
+    }
+    // And a mode that needs weights, without them, is a config error naming the field.
+    let d = Proc::spawn(
+        "gaitd",
+        &[
+            "--lockstep",
+            "--prefix",
+            &unique_prefix("noweights"),
+            "--mode",
+            "mppi",
+        ],
+    )
+    .wait(Duration::from_secs(30));
+    assert_eq!(d.status.and_then(|s| s.code()), Some(2), "{d:?}");
+    assert!(d.stderr.contains("weights"), "{}", d.stderr);
+}

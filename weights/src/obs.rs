@@ -1,0 +1,384 @@
+//! The observation layout shared by the daemon, the planner and the training tools: one frame of
+//! `OBS_DIM` floats, `HISTORY` frames per policy input. Legs and joints are in Unitree order
+//! (FR, FL, RR, RL × hip, thigh, calf).
+
+use core::f32::consts::TAU;
+use core::ops::Range;
+
+/// Floats in one observation frame.
+pub const OBS_DIM: usize = 70;
+/// Frames in the policy's input (oldest first).
+pub const HISTORY: usize = 30;
+pub const ACTION_DIM: usize = 12;
+/// Walk These Ways gait vector (θ1, θ2, θ3).
+pub const GAIT_DIM: usize = 3;
+pub const NUM_JOINTS: usize = 12;
+pub const NUM_LEGS: usize = 4;
+
+/// One named slice of the observation frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ObsField {
+    pub name: &'static str,
+    pub offset: usize,
+    pub size: usize,
+}
+
+const SPEC: [(&str, usize); 12] = [
+    ("projected_gravity", 3),
+    ("base_ang_vel", 3),
+    ("command", 3),
+    ("gait", GAIT_DIM),
+    ("gait_freq", 1),
+    ("gait_duty", 1),
+    ("clock_sin", NUM_LEGS),
+    ("clock_cos", NUM_LEGS),
+    ("joint_pos", NUM_JOINTS),
+    ("joint_vel", NUM_JOINTS),
+    ("action", ACTION_DIM),
+    ("last_action", ACTION_DIM),
+];
+
+const fn with_offsets(spec: [(&'static str, usize); 12]) -> [ObsField; 12] {
+    let mut out = [ObsField {
+        name: "",
+        offset: 0,
+        size: 0,
+    }; 12];
+    let mut offset = 0;
+    let mut i = 0;
+    while i < spec.len() {
+        out[i] = ObsField {
+            name: spec[i].0,
+            offset,
+            size: spec[i].1,
+        };
+        offset += spec[i].1;
+        i += 1;
+    }
+    out
+}
+
+/// The fields of one frame, in order.
+pub const FIELDS: [ObsField; 12] = with_offsets(SPEC);
+
+/// Each field's range in the frame.
+pub mod slot {
+    use super::FIELDS;
+    use core::ops::Range;
+
+    const fn range(i: usize) -> Range<usize> {
+        FIELDS[i].offset..FIELDS[i].offset + FIELDS[i].size
+    }
+
+    /// R(q)ᵀ·(0, 0, −1): gravity direction in the body frame.
+    pub const PROJECTED_GRAVITY: Range<usize> = range(0);
+    /// Gyro, rad/s, body frame.
+    pub const BASE_ANG_VEL: Range<usize> = range(1);
+    /// (vx, vy, yaw_rate).
+    pub const COMMAND: Range<usize> = range(2);
+    /// (θ1, θ2, θ3).
+    pub const GAIT: Range<usize> = range(3);
+    pub const GAIT_FREQ: Range<usize> = range(4);
+    pub const GAIT_DUTY: Range<usize> = range(5);
+    /// sin(2π·leg phase), FR, FL, RR, RL.
+    pub const CLOCK_SIN: Range<usize> = range(6);
+    pub const CLOCK_COS: Range<usize> = range(7);
+    /// q − q_nominal.
+    pub const JOINT_POS: Range<usize> = range(8);
+    pub const JOINT_VEL: Range<usize> = range(9);
+    /// a_{t−1}.
+    pub const ACTION: Range<usize> = range(10);
+    /// a_{t−2}.
+    pub const LAST_ACTION: Range<usize> = range(11);
+}
+
+/// FNV-1a 64 over each field's name bytes and size (u32 LE), then `history` (u32 LE).
+pub const fn layout_hash(fields: &[ObsField], history: usize) -> u64 {
+    const fn eat(mut h: u64, bytes: &[u8]) -> u64 {
+        let mut i = 0;
+        while i < bytes.len() {
+            h ^= bytes[i] as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            i += 1;
+        }
+        h
+    }
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut i = 0;
+    while i < fields.len() {
+        h = eat(h, fields[i].name.as_bytes());
+        h = eat(h, &(fields[i].size as u32).to_le_bytes());
+        i += 1;
+    }
+    eat(h, &(history as u32).to_le_bytes())
+}
+
+/// The hash of this build's layout; weights record it and are refused when it differs.
+pub const OBS_LAYOUT_HASH: u64 = layout_hash(&FIELDS, HISTORY);
+
+/// `x` mod 1 in [0, 1). A non-finite `x` gives 0 so a phase can never become NaN.
+pub fn wrap01(x: f32) -> f32 {
+    let r = x - x.floor();
+    // x − floor(x) rounds to 1.0 for tiny negative x.
+    if (0.0..1.0).contains(&r) {
+        r
+    } else {
+        0.0
+    }
+}
+
+/// `d` wrapped to [−0.5, 0.5): the shortest signed step on the unit circle.
+pub fn wrap_half(d: f32) -> f32 {
+    // wrap01 is < 1 and the subtraction is exact (Sterbenz) or rounds towards −0.5.
+    wrap01(d + 0.5) - 0.5
+}
+
+/// Per-leg phase offsets of a gait vector, Unitree order (FR, FL, RR, RL), each in [0, 1).
+pub fn leg_offsets(theta: [f32; GAIT_DIM]) -> [f32; NUM_LEGS] {
+    let [t1, t2, t3] = theta;
+    [wrap01(t2), wrap01(t1 + t2 + t3), wrap01(t1), wrap01(t3)]
+}
+
+/// What one frame is built from.
+#[derive(Debug, Clone, Copy)]
+pub struct ObsInputs<'a> {
+    /// Joint positions, rad.
+    pub q: &'a [f32; NUM_JOINTS],
+    /// Joint velocities, rad/s.
+    pub dq: &'a [f32; NUM_JOINTS],
+    /// Body→world orientation (w, x, y, z); need not be normalised.
+    pub imu_quat: [f32; 4],
+    /// Body angular velocity, rad/s.
+    pub gyro: [f32; 3],
+    /// (vx, vy, yaw_rate).
+    pub command: [f32; 3],
+    /// (θ1, θ2, θ3).
+    pub gait: [f32; GAIT_DIM],
+    pub gait_freq_hz: f32,
+    pub gait_duty: f32,
+    /// Global gait-clock phase in [0, 1).
+    pub clock_phase: f32,
+    pub q_nominal: &'a [f32; NUM_JOINTS],
+    /// a_{t−1}.
+    pub action: &'a [f32; ACTION_DIM],
+    /// a_{t−2}.
+    pub last_action: &'a [f32; ACTION_DIM],
+}
+
+/// Gravity direction in the body frame, R(q)ᵀ·(0, 0, −1), from a body→world quaternion
+/// (w, x, y, z). A zero or non-finite quaternion gives (0, 0, −1).
+pub fn projected_gravity(quat: [f32; 4]) -> [f32; 3] {
+    let n2: f32 = quat.iter().map(|c| c * c).sum();
+    if !n2.is_finite() || n2 < 1e-12 {
+        return [0.0, 0.0, -1.0];
+    }
+    let inv = 1.0 / n2.sqrt();
+    let [w, x, y, z] = quat.map(|c| c * inv);
+    // Minus the third row of R: Rᵀ·e_z picks R's bottom row.
+    [
+        -2.0 * (x * z - w * y),
+        -2.0 * (y * z + w * x),
+        -(1.0 - 2.0 * (x * x + y * y)),
+    ]
+}
+
+/// Builds one observation frame. Every non-finite input value (and any value that overflows)
+/// is written as 0, so `out` is always finite; a bad quaternion gives gravity (0, 0, −1).
+/// Does not allocate.
+pub fn build(out: &mut [f32; OBS_DIM], inp: &ObsInputs) {
+    out[slot::PROJECTED_GRAVITY].copy_from_slice(&projected_gravity(inp.imu_quat));
+    out[slot::BASE_ANG_VEL].copy_from_slice(&inp.gyro);
+    out[slot::COMMAND].copy_from_slice(&inp.command);
+    out[slot::GAIT].copy_from_slice(&inp.gait);
+    out[slot::GAIT_FREQ.start] = inp.gait_freq_hz;
+    out[slot::GAIT_DUTY.start] = inp.gait_duty;
+    set_clock(out, inp.clock_phase, inp.gait);
+    for (o, (q, qn)) in out[slot::JOINT_POS]
+        .iter_mut()
+        .zip(inp.q.iter().zip(inp.q_nominal))
+    {
+        *o = q - qn;
+    }
+    out[slot::JOINT_VEL].copy_from_slice(inp.dq);
+    out[slot::ACTION].copy_from_slice(inp.action);
+    out[slot::LAST_ACTION].copy_from_slice(inp.last_action);
+    for v in out.iter_mut() {
+        if !v.is_finite() {
+            *v = 0.0;
+        }
+    }
+}
+
+/// Writes only the clock slots: sin/cos(2π·wrap01(clock_phase + offset)) per leg. Non-finite
+/// phase or gait values count as 0. Panics if `out` is shorter than `OBS_DIM`.
+pub fn set_clock(out: &mut [f32], clock_phase: f32, gait: [f32; GAIT_DIM]) {
+    let finite = |x: f32| if x.is_finite() { x } else { 0.0 };
+    let phase = wrap01(finite(clock_phase));
+    let offsets = leg_offsets(gait.map(finite));
+    let (sin, cos) = out[slot::CLOCK_SIN.start..slot::CLOCK_COS.end].split_at_mut(NUM_LEGS);
+    for i in 0..NUM_LEGS {
+        let (s, c) = (TAU * wrap01(phase + offsets[i])).sin_cos();
+        sin[i] = s;
+        cos[i] = c;
+    }
+}
+
+/// The range of the field called `name`, if there is one.
+pub fn field(name: &str) -> Option<Range<usize>> {
+    FIELDS
+        .iter()
+        .find(|f| f.name == name)
+        .map(|f| f.offset..f.offset + f.size)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn standing_inputs<'a>(q: &'a [f32; 12], zeros: &'a [f32; 12], quat: [f32; 4]) -> ObsInputs<'a> {
+        ObsInputs {
+            q,
+            dq: zeros,
+            imu_quat: quat,
+            gyro: [0.0; 3],
+            command: [0.0; 3],
+            gait: [0.5, 0.0, 0.0],
+            gait_freq_hz: 3.0,
+            gait_duty: 0.5,
+            clock_phase: 0.25,
+            q_nominal: q,
+            action: zeros,
+            last_action: zeros,
+        }
+    }
+
+    #[test]
+    fn offsets_are_contiguous_and_sum_to_obs_dim() {
+        let mut next = 0;
+        for f in FIELDS {
+            assert_eq!(f.offset, next, "{}", f.name);
+            assert!(f.size > 0);
+            next += f.size;
+        }
+        assert_eq!(next, OBS_DIM);
+        assert_eq!(slot::GAIT, 9..12);
+        assert_eq!(slot::LAST_ACTION.end, OBS_DIM);
+        assert_eq!(field("joint_pos"), Some(slot::JOINT_POS));
+        assert_eq!(field("nope"), None);
+    }
+
+    #[test]
+    fn layout_hash_changes_with_name_size_and_history() {
+        assert_eq!(layout_hash(&FIELDS, HISTORY), OBS_LAYOUT_HASH);
+        let mut renamed = FIELDS;
+        renamed[3].name = "gaits";
+        assert_ne!(layout_hash(&renamed, HISTORY), OBS_LAYOUT_HASH);
+        let mut resized = FIELDS;
+        resized[11].size = 11;
+        assert_ne!(layout_hash(&resized, HISTORY), OBS_LAYOUT_HASH);
+        assert_ne!(layout_hash(&FIELDS, HISTORY + 1), OBS_LAYOUT_HASH);
+        // A tripwire: a new layout refuses every stored weights file (and README names the hash).
+        assert_eq!(OBS_LAYOUT_HASH, 0xa926_b90f_dc4c_0483);
+    }
+
+    #[test]
+    fn wrapping() {
+        assert_eq!(wrap01(1.25), 0.25);
+        assert_eq!(wrap01(-0.25), 0.75);
+        assert_eq!(wrap01(-1e-10), 0.0);
+        assert_eq!(wrap01(f32::NAN), 0.0);
+        assert_eq!(wrap01(f32::INFINITY), 0.0);
+        assert_eq!(wrap_half(0.75), -0.25);
+        assert_eq!(wrap_half(0.5), -0.5);
+        assert_eq!(wrap_half(-0.5), -0.5);
+        assert_eq!(wrap_half(0.25), 0.25);
+        for i in -1000..1000 {
+            let d = i as f32 * 0.0137;
+            let w = wrap_half(d);
+            assert!((-0.5..0.5).contains(&w), "{d} → {w}");
+        }
+    }
+
+    #[test]
+    fn leg_offsets_follow_walk_these_ways() {
+        assert_eq!(leg_offsets([0.5, 0.0, 0.0]), [0.0, 0.5, 0.5, 0.0]);
+        assert_eq!(leg_offsets([0.0, 0.0, 0.5]), [0.0, 0.5, 0.0, 0.5]);
+        assert_eq!(leg_offsets([0.5, 0.5, 0.5]), [0.5, 0.5, 0.5, 0.5]);
+    }
+
+    #[test]
+    fn standing_robot_sees_gravity_straight_down() {
+        let q = [0.1; 12];
+        let zeros = [0.0; 12];
+        let mut out = [f32::NAN; OBS_DIM];
+        build(&mut out, &standing_inputs(&q, &zeros, [1.0, 0.0, 0.0, 0.0]));
+        assert_eq!(&out[slot::PROJECTED_GRAVITY], &[0.0, 0.0, -1.0]);
+        assert!(out[slot::JOINT_POS].iter().all(|&v| v == 0.0));
+        assert_eq!(out[slot::GAIT_FREQ.start], 3.0);
+        // An unnormalised identity quaternion is the same orientation.
+        build(&mut out, &standing_inputs(&q, &zeros, [3.0, 0.0, 0.0, 0.0]));
+        assert_eq!(&out[slot::PROJECTED_GRAVITY], &[0.0, 0.0, -1.0]);
+    }
+
+    #[test]
+    fn rolled_ninety_degrees_sees_gravity_along_minus_y() {
+        let (s, c) = core::f32::consts::FRAC_PI_4.sin_cos();
+        let g = projected_gravity([c, s, 0.0, 0.0]);
+        // Roll +90° about x: the body's y axis points up, so gravity is along −y.
+        assert!(
+            g[0].abs() < 1e-6 && (g[1] + 1.0).abs() < 1e-6 && g[2].abs() < 1e-6,
+            "{g:?}"
+        );
+        // Pitch +90° about y: the body's x axis points down.
+        let g = projected_gravity([c, 0.0, s, 0.0]);
+        assert!(
+            (g[0] - 1.0).abs() < 1e-6 && g[1].abs() < 1e-6 && g[2].abs() < 1e-6,
+            "{g:?}"
+        );
+    }
+
+    #[test]
+    fn trot_clock_pairs_diagonal_legs() {
+        let mut out = [0.0; OBS_DIM];
+        set_clock(&mut out, 0.1, [0.5, 0.0, 0.0]);
+        let sin = &out[slot::CLOCK_SIN];
+        let cos = &out[slot::CLOCK_COS];
+        let (fr, fl, rr, rl) = (0, 1, 2, 3);
+        assert!((sin[fr] - sin[rl]).abs() < 1e-6 && (cos[fr] - cos[rl]).abs() < 1e-6);
+        assert!((sin[fl] - sin[rr]).abs() < 1e-6 && (cos[fl] - cos[rr]).abs() < 1e-6);
+        assert!((sin[fl] + sin[fr]).abs() < 1e-6 && (cos[fl] + cos[fr]).abs() < 1e-6);
+        assert!(((TAU * 0.1).sin() - sin[fr]).abs() < 1e-6);
+        // Nothing outside the clock slots is written.
+        assert!(out[..slot::CLOCK_SIN.start].iter().all(|&v| v == 0.0));
+        assert!(out[slot::CLOCK_COS.end..].iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn non_finite_inputs_give_finite_output() {
+        let q = [f32::NAN; 12];
+        let dq = [f32::INFINITY; 12];
+        let mut out = [0.0; OBS_DIM];
+        let inp = ObsInputs {
+            q: &q,
+            dq: &dq,
+            imu_quat: [f32::NAN, 0.0, 0.0, 0.0],
+            gyro: [f32::NAN, f32::NEG_INFINITY, 1.0],
+            command: [f32::NAN; 3],
+            gait: [f32::NAN; 3],
+            gait_freq_hz: f32::NAN,
+            gait_duty: f32::INFINITY,
+            clock_phase: f32::NAN,
+            q_nominal: &q,
+            action: &dq,
+            last_action: &q,
+        };
+        build(&mut out, &inp);
+        assert!(out.iter().all(|v| v.is_finite()), "{out:?}");
+        assert_eq!(&out[slot::PROJECTED_GRAVITY], &[0.0, 0.0, -1.0]);
+        assert_eq!(out[slot::BASE_ANG_VEL.start + 2], 1.0);
+        // A quaternion that overflows when squared, and a zero one.
+        let g = projected_gravity([f32::MAX, 0.0, 0.0, 0.0]);
+        assert_eq!(g, [0.0, 0.0, -1.0]);
+        assert_eq!(projected_gravity([0.0; 4]), [0.0, 0.0, -1.0]);
+    }
+}
