@@ -128,7 +128,7 @@ fn main() -> Result<()> {
         (PlannerConfig::realtime(), cli.realtime_plans),
     ];
     let mut rows = String::new();
-    let _ = writeln!(rows, "\n| planner | profile | H × N × M + Mπ | sample-steps | plans | p50 ms | p99 ms | p99.9 ms | max ms | warm start / rollouts / refit (p50 ms) | GFLOP/s |\n|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(rows, "\n| planner | profile | H × N × M + Mπ | sample-steps | plans | p50 ms | p99 ms | p99.9 ms | max ms | warm start / rollouts / refit (p50 ms) | GFLOP/s at p50 ¹ |\n|---|---|---|---|---|---|---|---|---|---|---|");
     let mut rust_p50 = Vec::new();
     for (cfg, n) in &profiles {
         let r = plans::time_plans(&dreamer, cfg.clone(), *n)?;
@@ -193,6 +193,11 @@ fn main() -> Result<()> {
             }
         }
     }
+    let _ = writeln!(
+        rows,
+        "\n¹ The multiply-adds of the plain algorithm (every policy forward over its whole 30-frame input) × 2 / p50; \
+         gaitd factors the policy's first layer by frame and does less work in its warm start, so its figure is an equivalent rate."
+    );
     let _ = std::fs::remove_dir_all(&weights_dir);
     print!("{rows}");
     out.push_str(&rows);
