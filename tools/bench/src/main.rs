@@ -61,11 +61,52 @@ fn pin(core: usize) -> Result<()> {
     Ok(())
 }
 
+/// One row of the table; empty cells stay blank.
+#[derive(Default)]
+struct Row {
+    what: String,
+    by: String,
+    config: String,
+    p50: Option<f64>,
+    p99: Option<f64>,
+    p999: Option<f64>,
+    max: Option<f64>,
+    gflops: Option<f64>,
+    peak_share: String,
+    detail: String,
+}
+
+const HEADER: &str = "| benchmark | implementation | configuration | p50 ms | p99 ms | p99.9 ms | max ms | GFLOP/s | % of peak | detail |\n|---|---|---|---|---|---|---|---|---|---|";
+
+fn print_row(out: &mut String, r: &Row) {
+    let ms = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.3}"));
+    let line = format!(
+        "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+        r.what,
+        r.by,
+        r.config,
+        ms(r.p50),
+        ms(r.p99),
+        ms(r.p999),
+        ms(r.max),
+        r.gflops.map_or(String::new(), |g| format!("{g:.1}")),
+        r.peak_share,
+        r.detail
+    );
+    println!("{line}");
+    let _ = writeln!(out, "{line}");
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     pin(cli.core)?;
     let mut out = String::new();
-    let _ = writeln!(out, "gaitd planner benchmark, pinned to core {}\n", cli.core);
+    let title = format!(
+        "gaitd planner benchmark, one table, everything pinned to core {}\n",
+        cli.core
+    );
+    println!("{title}\n{HEADER}");
+    let _ = writeln!(out, "{title}\n{HEADER}");
 
     // 1. Peaks.
     let skip = cli.plans_only;
@@ -75,12 +116,17 @@ fn main() -> Result<()> {
         .map(|b| (b, peak::fma_peak_gflops(b)))
         .collect();
     let peak_of = |bits: u32| peaks.iter().find(|p| p.0 == bits).and_then(|p| p.1);
-    let _ = writeln!(out, "| FMA peak, one core | GFLOP/s |\n|---|---|");
     for (b, p) in &peaks {
-        let _ = writeln!(
-            out,
-            "| {b}-bit | {} |",
-            p.map_or("n/a".into(), |v| format!("{v:.1}"))
+        print_row(
+            &mut out,
+            &Row {
+                what: "FMA peak".into(),
+                by: format!("{b}-bit FMA chains"),
+                config: "12 independent chains".into(),
+                gflops: *p,
+                peak_share: if p.is_some() { "100%".into() } else { "n/a".into() },
+                ..Row::default()
+            },
         );
     }
 
@@ -90,7 +136,6 @@ fn main() -> Result<()> {
         ("dynamics 82-256-128-70, batch 64", &[82, 256, 128, 70], 64),
         ("policy 2100-256-128-12, batch 30", &[2100, 256, 128, 12], 30),
     ];
-    let _ = writeln!(out, "\n| kernel | width | network (ELU) | GFLOP/s | % of its width's peak | % of widest peak |\n|---|---|---|---|---|---|");
     let widest = peaks.iter().filter_map(|p| p.1).fold(0.0, f64::max);
     for kernel in [Kernel::Scalar, Kernel::Glam, Kernel::Avx2, Kernel::Avx512] {
         if !kernel.available() {
@@ -107,16 +152,25 @@ fn main() -> Result<()> {
                 continue;
             }
             let g = kernels::kernel_gflops(kernel, sizes, Activation::Elu, batch);
-            let own = peak_of(bits).map_or("–".into(), |p| format!("{:.0}%", 100.0 * g / p));
-            let _ = writeln!(
-                out,
-                "| {} | {bits} | {name} | {g:.1} | {own} | {:.0}% |",
-                kernel.name(),
-                100.0 * g / widest
+            let own = peak_of(bits).map_or("–".into(), |p| format!("{:.0}% of {bits}-bit", 100.0 * g / p));
+            print_row(
+                &mut out,
+                &Row {
+                    what: "MLP kernel".into(),
+                    by: kernel.name().into(),
+                    config: format!("{name}, ELU"),
+                    gflops: Some(g),
+                    peak_share: own,
+                    detail: if widest > 0.0 {
+                        format!("{:.0}% of the widest peak", 100.0 * g / widest)
+                    } else {
+                        String::new()
+                    },
+                    ..Row::default()
+                },
             );
         }
     }
-    print!("{out}");
 
     // 3. Plans.
     let weights_dir = std::env::temp_dir().join(format!("gaitd-bench-weights-{}", std::process::id()));
@@ -127,30 +181,37 @@ fn main() -> Result<()> {
         (PlannerConfig::paper(), cli.paper_plans),
         (PlannerConfig::realtime(), cli.realtime_plans),
     ];
-    let mut rows = String::new();
-    let _ = writeln!(rows, "\n| planner | profile | H × N × M + Mπ | sample-steps | plans | p50 ms | p99 ms | p99.9 ms | max ms | warm start / rollouts / refit (p50 ms) | GFLOP/s at p50 ¹ |\n|---|---|---|---|---|---|---|---|---|---|---|");
-    let mut rust_p50 = Vec::new();
-    for (cfg, n) in &profiles {
-        let r = plans::time_plans(&dreamer, cfg.clone(), *n)?;
-        let _ = writeln!(
-            rows,
-            "| gaitd ({}) | {} | {} × {} × {} + {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {:.1} |",
-            r.kernel,
+    let describe = |cfg: &PlannerConfig, n: usize| {
+        format!(
+            "{}: H {} N {} M {} Mπ {} ({} sample-steps), {n} plans",
             cfg.profile,
             cfg.horizon,
             cfg.iterations,
             cfg.samples,
             cfg.policy_samples,
-            cfg.sample_steps(),
-            n,
-            r.total.p50,
-            r.total.p99,
-            r.total.p999,
-            r.total.max,
-            r.warm.p50,
-            r.rollout.p50,
-            r.refit.p50,
-            r.gflops
+            cfg.sample_steps()
+        )
+    };
+    let mut rust_p50 = Vec::new();
+    for (cfg, n) in &profiles {
+        let r = plans::time_plans(&dreamer, cfg.clone(), *n)?;
+        print_row(
+            &mut out,
+            &Row {
+                what: "plan".into(),
+                by: format!("gaitd ({})", r.kernel),
+                config: describe(cfg, *n),
+                p50: Some(r.total.p50),
+                p99: Some(r.total.p99),
+                p999: Some(r.total.p999),
+                max: Some(r.total.max),
+                gflops: Some(r.gflops),
+                detail: format!(
+                    "p50 warm start {:.3} / rollouts {:.3} / refit {:.3} ms",
+                    r.warm.p50, r.rollout.p50, r.refit.p50
+                ),
+                ..Row::default()
+            },
         );
         rust_p50.push((cfg.clone(), r.total.p50));
     }
@@ -166,41 +227,36 @@ fn main() -> Result<()> {
         for (cfg, n) in &profiles {
             let n = (*n).min(if cfg.profile == "paper" { 60 } else { 1000 });
             let j = plans::jax(&cli.jax_python, &weights_dir, cfg, n, cli.core)?;
-            let _ = writeln!(
-                rows,
-                "| JAX {} (jit, CPU) | {} | {} × {} × {} + {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | – | {:.1} |",
-                j.version,
-                cfg.profile,
-                cfg.horizon,
-                cfg.iterations,
-                cfg.samples,
-                cfg.policy_samples,
-                cfg.sample_steps(),
-                n,
-                j.p50,
-                j.p99,
-                j.p999,
-                j.max,
-                j.gflops
+            let ours = rust_p50
+                .iter()
+                .find(|(c, _)| c.profile == cfg.profile)
+                .map(|(_, p)| *p);
+            print_row(
+                &mut out,
+                &Row {
+                    what: "plan".into(),
+                    by: format!("JAX {} (jit, CPU)", j.version),
+                    config: describe(cfg, n),
+                    p50: Some(j.p50),
+                    p99: Some(j.p99),
+                    p999: Some(j.p999),
+                    max: Some(j.max),
+                    gflops: Some(j.gflops),
+                    detail: ours.map_or(String::new(), |o| {
+                        format!("gaitd is {:.2}× faster at p50", j.p50 / o)
+                    }),
+                    ..Row::default()
+                },
             );
-            if let Some((_, ours)) = rust_p50.iter().find(|(c, _)| c.profile == cfg.profile) {
-                let _ = writeln!(
-                    rows,
-                    "| speed-up over JAX | {} | | | | {:.2}× | | | | | |",
-                    cfg.profile,
-                    j.p50 / ours
-                );
-            }
         }
     }
-    let _ = writeln!(
-        rows,
-        "\n¹ The multiply-adds of the plain algorithm (every policy forward over its whole 30-frame input) × 2 / p50; \
-         gaitd factors the policy's first layer by frame and does less work in its warm start, so its figure is an equivalent rate."
-    );
+    let note = "\nGFLOP/s of a plan: the multiply-adds of the plain algorithm (every policy forward over its whole \
+                30-frame input) × 2 / p50. gaitd factors the policy's first layer by frame and does less work in its \
+                warm start, so its plan figure is an equivalent rate.";
+    println!("{note}");
+    out.push_str(note);
+    out.push('\n');
     let _ = std::fs::remove_dir_all(&weights_dir);
-    print!("{rows}");
-    out.push_str(&rows);
     if let Some(path) = &cli.out {
         std::fs::write(path, &out).with_context(|| format!("writing {}", path.display()))?;
     }
