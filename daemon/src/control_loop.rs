@@ -61,9 +61,10 @@ pub struct ControlLoop {
     /// A learned controller is driving the robot.
     walking: bool,
     ws: Workspace,
-    /// Allocation counts when counting started (after the first tick with a state).
+    /// Allocation counts when counting started (one second after the first state).
     allocs_at_start: (u64, u64),
     counting: bool,
+    ticks_with_state: u64,
 }
 
 impl ControlLoop {
@@ -103,6 +104,7 @@ impl ControlLoop {
             ws,
             allocs_at_start: (0, 0),
             counting: false,
+            ticks_with_state: 0,
         };
         // The first publish on a thread sets up its sample-handle pool (gaitd-ipc): do it
         // here, with a damping command (what the first tick sends anyway) and an empty
@@ -352,12 +354,18 @@ impl ControlLoop {
         st.ticks += 1;
         st.last_ns = sent_ns;
         ws.prev_wake_ns = woke_ns;
-        // Count from the end of the first tick with a state: its publishes connected every
-        // peer that was up (iceoryx2 allocates when it connects a new port, never per message).
-        if have_state && !self.counting {
-            self.counting = true;
-            self.allocs_at_start = crate::alloc_count::counts();
-            crate::alloc_count::arm(true);
+        // Count from one second after the first state. iceoryx2 allocates when a port connects
+        // to a newly started peer (never per message), and a simulator starting after the
+        // daemon finishes creating its ports within its first ticks.
+        if self.counting {
+            st.counted_ticks += 1;
+        } else if have_state {
+            self.ticks_with_state += 1;
+            if self.ticks_with_state >= self.cfg.rate_hz as u64 {
+                self.counting = true;
+                self.allocs_at_start = crate::alloc_count::counts();
+                crate::alloc_count::arm(true);
+            }
         }
         Ok(())
     }

@@ -26,6 +26,8 @@ pub struct LoopStats {
     /// Heap allocations and frees inside the loop (counted by `alloc_count`).
     pub loop_allocations: u64,
     pub loop_frees: u64,
+    /// Ticks run while allocations were counted.
+    pub counted_ticks: u64,
 }
 
 fn histogram() -> Histogram<u64> {
@@ -50,6 +52,7 @@ impl LoopStats {
             plan_fallbacks: 0,
             loop_allocations: 0,
             loop_frees: 0,
+            counted_ticks: 0,
         }
     }
 
@@ -109,8 +112,8 @@ impl LoopStats {
         }
         let _ = writeln!(
             s,
-            "  allocations in loop {}  frees in loop {}",
-            self.loop_allocations, self.loop_frees
+            "  allocations in loop {}  frees in loop {}  counted over {} ticks",
+            self.loop_allocations, self.loop_frees, self.counted_ticks
         );
         let _ = writeln!(s, "  rejected messages: {}", RejectCounts(&self.rejects));
         s

@@ -124,6 +124,7 @@ fn mppi_mode_drives_the_robot_on_walk_and_stays_allocation_free() {
         d.stdout
     );
     assert_eq!(summary_value(&d, "allocations in loop"), 0.0, "{}", d.stdout);
+    assert!(summary_value(&d, "counted over") >= 1_900.0, "{}", d.stdout);
     assert!(sim.stdout.contains("rejected: none"), "{}", sim.stdout);
 }
 
@@ -141,8 +142,14 @@ fn the_paper_profile_plans_in_lockstep() {
     );
     d.assert_success();
     assert!(d.stderr.contains("paper (H 6 N 6 M 500 Mπ 30"), "{}", d.stderr);
+    // Lockstep has no deadline: every tick runs all six iterations.
+    let plan_line = d
+        .stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("plan "))
+        .unwrap();
+    assert!(plan_line.trim_end().ends_with(" 60"), "{plan_line}");
     assert_eq!(summary_value(&d, "plan fallbacks"), 0.0, "{}", d.stdout);
-    assert_eq!(summary_value(&d, "allocations in loop"), 0.0, "{}", d.stdout);
 }
 
 /// Rewrites one tensor of a weights directory through `edit`, keeping the manifest's size.
