@@ -14,6 +14,7 @@ use crate::controller::{damping, enforce_limits, StandController, TickInput};
 use crate::learned::Learned;
 use crate::stats::LoopStats;
 use crate::timer::{monotonic_ns, Schedule, TickTimes};
+use gaitd_planner::Fallback;
 
 /// Limits on how long the loop runs (for demos and tests); `None` runs until a signal.
 #[derive(Debug, Clone, Copy, Default)]
@@ -61,9 +62,9 @@ pub struct ControlLoop {
     /// A learned controller is driving the robot.
     walking: bool,
     ws: Workspace,
-    /// Allocation counts when counting started (one second after the first state).
-    allocs_at_start: (u64, u64),
-    counting: bool,
+    /// Allocation counts when counting started (one second after the first state); None
+    /// before.
+    alloc_base: Option<(u64, u64)>,
     ticks_with_state: u64,
 }
 
@@ -102,8 +103,7 @@ impl ControlLoop {
             learned,
             walking: false,
             ws,
-            allocs_at_start: (0, 0),
-            counting: false,
+            alloc_base: None,
             ticks_with_state: 0,
         };
         // The first publish on a thread sets up its sample-handle pool (gaitd-ipc): do it
@@ -133,12 +133,12 @@ impl ControlLoop {
     }
 
     fn update_alloc_stats(&mut self) {
-        if !self.counting {
+        let Some((a0, f0)) = self.alloc_base else {
             return;
-        }
+        };
         let (a, f) = crate::alloc_count::counts();
-        self.ws.stats.loop_allocations = a - self.allocs_at_start.0;
-        self.ws.stats.loop_frees = f - self.allocs_at_start.1;
+        self.ws.stats.loop_allocations = a - a0;
+        self.ws.stats.loop_frees = f - f0;
     }
 
     fn run_loop(
@@ -231,7 +231,7 @@ impl ControlLoop {
         };
         self.controller.tick(&input, &mut ws.cmd);
         let stand_code = self.controller.state_code();
-        let mut planned = false;
+        let mut plan = None;
         if let Some(l) = self.learned.as_mut() {
             use gaitd_schema::controller_state as cs;
             let healthy = have_state && matches!(stand_code, cs::STANDING | cs::STANDING_UP);
@@ -243,17 +243,15 @@ impl ControlLoop {
                     0
                 };
                 match self.cfg.mode {
-                    Mode::Shadow => {
-                        l.plan(plan_deadline, true);
-                        planned = true;
-                    }
+                    Mode::Shadow => plan = Some(l.plan(plan_deadline)),
                     Mode::Mppi | Mode::Policy => {
                         let walk = ws.operator.mode == gaitd_schema::operator_mode::WALK
                             && (stand_code == cs::STANDING || self.walking);
                         if walk {
                             let a = if self.cfg.mode == Mode::Mppi {
-                                planned = true;
-                                l.plan(plan_deadline, true)
+                                let out = l.plan(plan_deadline);
+                                plan = Some(out);
+                                out.action
                             } else {
                                 l.policy()
                             };
@@ -301,12 +299,12 @@ impl ControlLoop {
         if let Some(l) = &self.learned {
             t.gait = l.gait();
             t.gait_freq_hz = l.freq_hz();
-            t.plan_action = l.report.action;
-            if planned {
-                let r = &l.report;
-                t.plan_ns = r.plan_ns as i64;
+            t.plan_action = l.proposed;
+            if let Some(r) = &plan {
+                let plan_ns = r.timings.total_ns;
+                t.plan_ns = plan_ns as i64;
                 t.plan_iterations = r.iterations;
-                t.plan_fallback = r.fallback;
+                t.plan_fallback = r.fallback.code();
                 t.plan_best_return = if r.best_return.is_finite() {
                     r.best_return
                 } else {
@@ -317,18 +315,16 @@ impl ControlLoop {
                 } else {
                     0.0
                 };
-                LoopStats::record(&mut ws.stats.plan, r.plan_ns as i64);
-                if r.fallback != 0 {
+                LoopStats::record(&mut ws.stats.plan, plan_ns as i64);
+                if r.fallback != Fallback::None {
                     ws.stats.plan_fallbacks += 1;
                 }
             }
         }
         let (allocs, frees) = crate::alloc_count::counts();
-        t.loop_allocations = if self.counting {
-            (allocs + frees).saturating_sub(self.allocs_at_start.0 + self.allocs_at_start.1) as u32
-        } else {
-            0
-        };
+        t.loop_allocations = self
+            .alloc_base
+            .map_or(0, |(a0, f0)| (allocs + frees).saturating_sub(a0 + f0) as u32);
         t.missed_deadlines = ws.stats.missed_deadlines;
         t.stale_state_ticks = ws.stats.stale_state_ticks;
         t.rejects = ws.stats.rejects;
@@ -357,13 +353,12 @@ impl ControlLoop {
         // Count from one second after the first state. iceoryx2 allocates when a port connects
         // to a newly started peer (never per message), and a simulator starting after the
         // daemon finishes creating its ports within its first ticks.
-        if self.counting {
+        if self.alloc_base.is_some() {
             st.counted_ticks += 1;
         } else if have_state {
             self.ticks_with_state += 1;
             if self.ticks_with_state >= self.cfg.rate_hz as u64 {
-                self.counting = true;
-                self.allocs_at_start = crate::alloc_count::counts();
+                self.alloc_base = Some(crate::alloc_count::counts());
                 crate::alloc_count::arm(true);
             }
         }

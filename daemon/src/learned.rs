@@ -6,10 +6,10 @@
 //! (Algorithm 1, gait chosen by the plan) → action in the weights' action space →
 //! `q_des = q_nominal + scale·a` under the weights' Kp and Kd.
 
-use gaitd_planner::{Fallback, Model, PlanInput, PlanOutput, PlannerConfig, Workspace};
+use gaitd_planner::{Model, PlanInput, PlanOutput, PlannerConfig, Workspace};
 use gaitd_schema::{motor_mode, LowCmd, LowState, OperatorCmd, NUM_JOINTS};
 use gaitd_weights::obs::{self, ObsInputs, ACTION_DIM, GAIT_DIM, OBS_DIM};
-use gaitd_weights::Dreamer;
+use gaitd_weights::{Control, Dreamer};
 
 use crate::config::{Config, Mode};
 
@@ -25,27 +25,14 @@ pub enum LearnedError {
     Rate { weights_dt: f64, tick_dt: f64 },
 }
 
-/// What the last tick's plan produced, for telemetry.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct PlanReport {
-    pub plan_ns: u64,
-    pub iterations: u32,
-    /// [`Fallback`] as the telemetry code (0 none, 1 deadline, 2 invalid returns, 3 input).
-    pub fallback: u32,
-    pub best_return: f32,
-    pub elite_return: f32,
-    pub action: [f32; ACTION_DIM],
-}
-
 pub struct Learned {
     model: Model,
     ws: Workspace,
     mode: Mode,
+    /// The weights' action space (gains, scale, clip, nominal pose).
+    control: Control,
+    /// `control.q_nominal` as the observation builder takes it.
     q_nominal: [f32; NUM_JOINTS],
-    scale: [f32; NUM_JOINTS],
-    kp: f32,
-    kd: f32,
-    clip: f32,
     dt: f32,
     /// The gait in force (θ) and the gait clock.
     gait: [f32; GAIT_DIM],
@@ -57,16 +44,8 @@ pub struct Learned {
     action: [f32; ACTION_DIM],
     last_action: [f32; ACTION_DIM],
     obs: [f32; OBS_DIM],
-    pub report: PlanReport,
-}
-
-fn fallback_code(f: Fallback) -> u32 {
-    match f {
-        Fallback::None => 0,
-        Fallback::Deadline => 1,
-        Fallback::InvalidReturns => 2,
-        Fallback::InvalidInput => 3,
-    }
+    /// The planner's or the policy's action of the last tick that ran one (telemetry).
+    pub proposed: [f32; ACTION_DIM],
 }
 
 impl Learned {
@@ -85,18 +64,13 @@ impl Learned {
         let model = Model::new(dreamer, planner)?;
         let ws = model.workspace();
         let mut q_nominal = [0.0; NUM_JOINTS];
-        let mut scale = [0.0; NUM_JOINTS];
         q_nominal.copy_from_slice(&c.q_nominal);
-        scale.copy_from_slice(&c.action_scale);
         Ok(Learned {
             model,
             ws,
             mode: cfg.mode,
+            control: c.clone(),
             q_nominal,
-            scale,
-            kp: c.kp,
-            kd: c.kd,
-            clip: c.action_clip,
             dt: tick_dt as f32,
             gait: cfg.gait.theta,
             default_gait: cfg.gait.theta,
@@ -106,7 +80,7 @@ impl Learned {
             action: [0.0; ACTION_DIM],
             last_action: [0.0; ACTION_DIM],
             obs: [0.0; OBS_DIM],
-            report: PlanReport::default(),
+            proposed: [0.0; ACTION_DIM],
         })
     }
 
@@ -154,10 +128,10 @@ impl Learned {
         self.model.push_observation(&mut self.ws, &self.obs);
     }
 
-    /// One plan (modes `mppi` and `shadow`). `deadline_ns` 0 means none. In `mppi` the plan's
-    /// gait becomes the gait in force.
-    pub fn plan(&mut self, deadline_ns: u64, adopt_gait: bool) -> [f32; ACTION_DIM] {
-        let out: PlanOutput = self.model.plan(
+    /// One plan (modes `mppi` and `shadow`). `deadline_ns` 0 means none. The plan's gait
+    /// becomes the gait in force.
+    pub fn plan(&mut self, deadline_ns: u64) -> PlanOutput {
+        let out = self.model.plan(
             &mut self.ws,
             &PlanInput {
                 obs: &self.obs,
@@ -166,44 +140,26 @@ impl Learned {
                 deadline_ns,
             },
         );
-        if adopt_gait {
-            self.gait = out.gait;
-        }
-        self.report = PlanReport {
-            plan_ns: out.timings.total_ns,
-            iterations: out.iterations,
-            fallback: fallback_code(out.fallback),
-            best_return: out.best_return,
-            elite_return: out.elite_return,
-            action: out.action,
-        };
-        out.action
+        self.gait = out.gait;
+        self.proposed = out.action;
+        out
     }
 
     /// The cloned policy's action (mode `policy`).
     pub fn policy(&mut self) -> [f32; ACTION_DIM] {
-        let a = self.model.policy_action(&mut self.ws);
-        self.report = PlanReport {
-            action: a,
-            ..PlanReport::default()
-        };
-        a
+        self.proposed = self.model.policy_action(&mut self.ws);
+        self.proposed
     }
 
     /// Writes the motor command of `action` (clipped; a non-finite value means nominal).
     pub fn command(&self, action: &[f32; ACTION_DIM], out: &mut LowCmd) {
         for (j, &a) in action.iter().enumerate() {
-            let a = if a.is_finite() {
-                a.clamp(-self.clip, self.clip)
-            } else {
-                0.0
-            };
-            out.q_des[j] = self.q_nominal[j] + self.scale[j] * a;
+            out.q_des[j] = self.control.q_des(j, a);
         }
         out.mode = [motor_mode::SERVO; NUM_JOINTS];
         out.dq_des = [0.0; NUM_JOINTS];
-        out.kp = [self.kp; NUM_JOINTS];
-        out.kd = [self.kd; NUM_JOINTS];
+        out.kp = [self.control.kp; NUM_JOINTS];
+        out.kd = [self.control.kd; NUM_JOINTS];
         out.tau_ff = [0.0; NUM_JOINTS];
     }
 
@@ -212,13 +168,8 @@ impl Learned {
     pub fn sent(&mut self, cmd: &LowCmd) {
         self.last_action = self.action;
         for j in 0..NUM_JOINTS {
-            let a = if cmd.mode[j] == motor_mode::SERVO {
-                (cmd.q_des[j] - self.q_nominal[j]) / self.scale[j]
-            } else {
-                0.0
-            };
-            self.action[j] = if a.is_finite() {
-                a.clamp(-self.clip, self.clip)
+            self.action[j] = if cmd.mode[j] == motor_mode::SERVO {
+                self.control.action(j, cmd.q_des[j])
             } else {
                 0.0
             };
@@ -280,12 +231,14 @@ mod tests {
     fn mppi_plans_and_adopts_the_gait_policy_keeps_the_fixed_one() {
         let mut l = learned(Mode::Mppi);
         let op = OperatorCmd::empty(1);
+        let mut iterations = 0;
         for _ in 0..5 {
             l.observe(&standing(), &op);
-            let a = l.plan(0, true);
-            assert!(a.iter().all(|v| v.is_finite()));
+            let out = l.plan(0);
+            assert!(out.action.iter().all(|v| v.is_finite()));
+            iterations = out.iterations;
         }
-        assert!(l.report.iterations > 0);
+        assert!(iterations > 0);
         assert!(l.gait().iter().all(|g| (0.0..1.0).contains(g)));
 
         let mut p = learned(Mode::Policy);

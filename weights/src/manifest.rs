@@ -108,6 +108,29 @@ fn short_f32s<S: Serializer>(v: &[f32], s: S) -> Result<S::Ok, S::Error> {
     s.collect_seq(v.iter().map(|&x| short(x)))
 }
 
+impl Control {
+    /// Joint `j`'s position target for action `a`: `q_nominal + action_scale·clip(a)`; a
+    /// non-finite action means the nominal pose.
+    pub fn q_des(&self, j: usize, a: f32) -> f32 {
+        let a = if a.is_finite() {
+            a.clamp(-self.action_clip, self.action_clip)
+        } else {
+            0.0
+        };
+        self.q_nominal[j] + self.action_scale[j] * a
+    }
+
+    /// The action whose target is `q_des` for joint `j`, clipped (non-finite: 0).
+    pub fn action(&self, j: usize, q_des: f32) -> f32 {
+        let a = (q_des - self.q_nominal[j]) / self.action_scale[j];
+        if a.is_finite() {
+            a.clamp(-self.action_clip, self.action_clip)
+        } else {
+            0.0
+        }
+    }
+}
+
 impl ObservationSpec {
     /// This build's layout.
     pub fn current() -> ObservationSpec {

@@ -39,6 +39,19 @@ pub enum Fallback {
     InvalidInput,
 }
 
+impl Fallback {
+    /// The telemetry code (`Telemetry::plan_fallback`): 0 none, 1 deadline, 2 invalid
+    /// returns, 3 invalid input.
+    pub const fn code(self) -> u32 {
+        match self {
+            Fallback::None => 0,
+            Fallback::Deadline => 1,
+            Fallback::InvalidReturns => 2,
+            Fallback::InvalidInput => 3,
+        }
+    }
+}
+
 /// Where one plan's time went.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct PlanTimings {
@@ -78,9 +91,7 @@ pub struct PlanInput<'a> {
 pub struct Model {
     cfg: PlannerConfig,
     kernel: Kernel,
-    /// The whole cloned policy (the reference the factored form below is tested against).
-    policy: Mlp,
-    /// The policy's first layer factored by frame: a history is 30 frames, and W₁·x is the
+    /// The cloned policy's first layer factored by frame: a history is 30 frames, and W₁·x is the
     /// sum of one product per frame. `policy_frames` gives all 30 per-frame products of one
     /// new frame (computed once, when the frame arrives); `policy_tails[k − 1]` applies the
     /// last k frame blocks to a copy's k predicted frames at warm-start step k; the products
@@ -121,7 +132,6 @@ pub struct Workspace {
     vin: Box<[f32]>,
     /// Policy copies' predicted frames, normalised, `[Mπ][H][O]`.
     frames: Box<[f32]>,
-    s_policy: Scratch,
     /// Per-frame first-layer products of the last `L` frames, a ring `[L][L · hidden]`;
     /// `z_oldest` is the slot of the oldest frame.
     zring: Box<[f32]>,
@@ -143,9 +153,11 @@ pub struct Workspace {
     have_prev: bool,
     /// Copy 0's (noise-free) policy actions: the actor-divergence reference.
     cloned: [[f32; A]; MAX_HORIZON],
-    /// The last `L` normalised observations, oldest first.
-    history: Box<[f32]>,
-    history_len: usize,
+    /// The current observation, normalised (the real frames enter the policy only through
+    /// their products in `zring`).
+    frame: [f32; O],
+    /// Whether any observation has arrived since the start or the last reset.
+    has_history: bool,
     /// Running means of one warm-start step, one sampled rollout step and one iteration,
     /// for the deadline checks.
     step_estimate: Estimate,
@@ -172,6 +184,42 @@ impl Estimate {
     /// Whether work started now would end after `deadline_ns` (0: no deadline).
     fn would_miss(&self, now_ns: u64, deadline_ns: u64) -> bool {
         deadline_ns > 0 && now_ns as f64 + 1.5 * self.mean_ns > deadline_ns as f64
+    }
+}
+
+/// A step's action (as sampled) and its gait wrapped to [0, 1).
+fn split_step(x: &[f32; D]) -> ([f32; A], [f32; G]) {
+    let mut action = [0.0; A];
+    action.copy_from_slice(&x[..A]);
+    let mut gait = [0.0; G];
+    for (g, v) in gait.iter_mut().zip(&x[A..]) {
+        *g = obs::wrap01(*v);
+    }
+    (action, gait)
+}
+
+/// `to[k] = from[k + 1]` for the first `h` steps, the last repeated: the next tick's warm start.
+fn shift(from: &[[f32; D]; MAX_HORIZON], to: &mut [[f32; D]; MAX_HORIZON], h: usize) {
+    for k in 0..h {
+        to[k] = from[(k + 1).min(h - 1)];
+    }
+}
+
+impl PlanOutput {
+    /// A tick that sends `action` without planning (see [`Fallback`]).
+    fn unplanned(action: [f32; A], gait: [f32; G], fallback: Fallback, t0: u64) -> PlanOutput {
+        PlanOutput {
+            action,
+            gait,
+            iterations: 0,
+            fallback,
+            best_return: f32::NAN,
+            elite_return: f32::NAN,
+            timings: PlanTimings {
+                total_ns: now_ns() - t0,
+                ..PlanTimings::default()
+            },
+        }
     }
 }
 
@@ -301,7 +349,6 @@ impl Model {
         }
         Ok(Model {
             kernel,
-            policy: pack("policy", &dreamer.policy, kernel)?,
             policy_frames,
             policy_tails,
             policy_head,
@@ -338,8 +385,8 @@ impl Model {
             c.iterations as u64,
         );
         let step = (self.dynamics.macs_per_row() + self.reward.macs_per_row()) as u64;
-        p * h * self.policy.macs_per_row() as u64
-            + (p + n * m) * (h * step + self.value.macs_per_row() as u64)
+        let policy = (L * O * self.hidden1 + self.policy_head.macs_per_row()) as u64;
+        p * h * policy + (p + n * m) * (h * step + self.value.macs_per_row() as u64)
     }
 
     /// Allocates the one workspace the loop reuses.
@@ -358,7 +405,6 @@ impl Model {
             inp: vec![0.0; batch * IN].into_boxed_slice(),
             vin: vec![0.0; batch * O].into_boxed_slice(),
             frames: vec![0.0; p * h * O].into_boxed_slice(),
-            s_policy: self.policy.scratch(1),
             zring: vec![0.0; L * L * self.hidden1].into_boxed_slice(),
             z_oldest: 0,
             s_frames: self.policy_frames.scratch(1),
@@ -375,34 +421,24 @@ impl Model {
             prev_mu: [[0.0; D]; MAX_HORIZON],
             have_prev: false,
             cloned: [[0.0; A]; MAX_HORIZON],
-            history: vec![0.0; L * O].into_boxed_slice(),
-            history_len: 0,
+            frame: [0.0; O],
+            has_history: false,
             step_estimate: Estimate::default(),
             rollout_estimate: Estimate::default(),
             iteration_estimate: Estimate::default(),
         }
     }
 
-    /// Appends the current raw observation to the history (normalised). Until `L` frames
-    /// have arrived the oldest slots repeat the first one.
+    /// Appends the current raw observation to the history: its normalised frame's products
+    /// with every frame block of the policy's first layer. Until `L` frames have arrived the
+    /// oldest slots repeat the first one.
     pub fn push_observation(&self, ws: &mut Workspace, o: &[f32; O]) {
-        let h = &mut ws.history;
-        let first = ws.history_len == 0;
-        if first {
-            for f in 0..L {
-                self.normalise(o, &mut h[f * O..(f + 1) * O]);
-            }
-        } else {
-            h.copy_within(O.., 0);
-            self.normalise(o, &mut h[(L - 1) * O..]);
-        }
-        ws.history_len = (ws.history_len + 1).min(L);
+        let first = !ws.has_history;
+        ws.has_history = true;
+        self.normalise(o, &mut ws.frame);
         let zlen = L * self.hidden1;
         let slot = if first { 0 } else { ws.z_oldest };
-        match self
-            .policy_frames
-            .forward(&ws.history[(L - 1) * O..], O, 1, &mut ws.s_frames)
-        {
+        match self.policy_frames.forward(&ws.frame, O, 1, &mut ws.s_frames) {
             Ok(z) => ws.zring[slot * zlen..(slot + 1) * zlen].copy_from_slice(z.row(0)),
             Err(_) => ws.zring[slot * zlen..(slot + 1) * zlen].fill(0.0),
         }
@@ -447,14 +483,25 @@ impl Model {
 
     /// Forgets the history and the previous plan (after the robot was stopped).
     pub fn reset(&self, ws: &mut Workspace) {
-        ws.history_len = 0;
+        ws.has_history = false;
         ws.have_prev = false;
     }
 
-    fn normalise(&self, o: &[f32], out: &mut [f32]) {
+    /// `n(o)` for a history frame: a non-finite value becomes 0, so one bad measurement
+    /// cannot poison the 30 ticks it stays in the history.
+    pub fn normalise(&self, o: &[f32], out: &mut [f32]) {
+        self.normalised(o, out);
+        for v in out.iter_mut().take(O) {
+            if !v.is_finite() {
+                *v = 0.0;
+            }
+        }
+    }
+
+    /// `n(o)` for the rollouts: non-finite predictions stay non-finite, so their returns are.
+    fn normalised(&self, o: &[f32], out: &mut [f32]) {
         for j in 0..O {
-            let v = (o[j] - self.mean[j]) * self.inv_std[j];
-            out[j] = if v.is_finite() { v } else { 0.0 };
+            out[j] = (o[j] - self.mean[j]) * self.inv_std[j];
         }
     }
 
@@ -474,17 +521,6 @@ impl Model {
         a
     }
 
-    /// The same action through the whole, unfactored policy (tests compare the two).
-    pub fn policy_action_reference(&self, ws: &mut Workspace) -> [f32; A] {
-        let mut a = [0.0; A];
-        if let Ok(out) = self.policy.forward(&ws.history, L * O, 1, &mut ws.s_policy) {
-            for (d, s) in a.iter_mut().zip(out.row(0)) {
-                *d = s.clamp(-self.action_clip, self.action_clip);
-            }
-        }
-        a
-    }
-
     /// Algorithm 1: one plan from the current observation. Never allocates, never panics on
     /// bad values (non-finite returns fall back to the warm-start action).
     pub fn plan(&self, ws: &mut Workspace, input: &PlanInput) -> PlanOutput {
@@ -493,45 +529,18 @@ impl Model {
         let t0 = now_ns();
         if !input.obs.iter().all(|v| v.is_finite()) {
             ws.have_prev = false;
-            return PlanOutput {
-                action: self.policy_action(ws),
-                gait: input.gait_prev,
-                iterations: 0,
-                fallback: Fallback::InvalidInput,
-                best_return: f32::NAN,
-                elite_return: f32::NAN,
-                timings: PlanTimings {
-                    total_ns: now_ns() - t0,
-                    ..PlanTimings::default()
-                },
-            };
+            let action = self.policy_action(ws);
+            return PlanOutput::unplanned(action, input.gait_prev, Fallback::InvalidInput, t0);
         }
 
         // No time even for the warm start (the tick woke late): send the previous plan's
         // shifted first action, which is this tick's warm-start mean, and do no work.
         let shifted = c.init_mean == InitMean::Shifted && ws.have_prev;
         if shifted && ws.step_estimate.would_miss(t0, input.deadline_ns) {
-            let mut action = [0.0; A];
-            action.copy_from_slice(&ws.prev_mu[0][..A]);
-            let mut gait = [0.0; G];
-            for (i, g) in gait.iter_mut().enumerate() {
-                *g = obs::wrap01(ws.prev_mu[0][A + i]);
-            }
-            for k in 0..h {
-                ws.prev_mu[k] = ws.prev_mu[(k + 1).min(h - 1)];
-            }
-            return PlanOutput {
-                action,
-                gait,
-                iterations: 0,
-                fallback: Fallback::Deadline,
-                best_return: f32::NAN,
-                elite_return: f32::NAN,
-                timings: PlanTimings {
-                    total_ns: now_ns() - t0,
-                    ..PlanTimings::default()
-                },
-            };
+            let (action, gait) = split_step(&ws.prev_mu[0]);
+            let prev = ws.prev_mu;
+            shift(&prev, &mut ws.prev_mu, h);
+            return PlanOutput::unplanned(action, gait, Fallback::Deadline, t0);
         }
 
         // 1. Warm start: Mπ policy copies through the dynamics.
@@ -584,10 +593,8 @@ impl Model {
             ws.cloned[k].copy_from_slice(&ws.xs[x0..x0 + A]);
             self.step(ws, input, m, p, k);
             for copy in 0..p {
-                let (o_row, f) = (copy * O, (copy * h + k) * O);
-                for j in 0..O {
-                    ws.frames[f + j] = (ws.obs[o_row + j] - self.mean[j]) * self.inv_std[j];
-                }
+                let f = (copy * h + k) * O;
+                self.normalised(&ws.obs[copy * O..(copy + 1) * O], &mut ws.frames[f..f + O]);
             }
             ws.step_estimate.record(now_ns() - step_start);
         }
@@ -615,12 +622,7 @@ impl Model {
             }
         }
 
-        let mut warm_action = [0.0; A];
-        warm_action.copy_from_slice(&ws.mu[0][..A]);
-        let mut warm_gait = [0.0; G];
-        for (i, g) in warm_gait.iter_mut().enumerate() {
-            *g = obs::wrap01(ws.mu[0][A + i]);
-        }
+        let (warm_action, warm_gait) = split_step(&ws.mu[0]);
 
         // 3–5. Iterations: sample, roll out, refit with momentum.
         let mut timings = PlanTimings {
@@ -670,28 +672,18 @@ impl Model {
 
         // 6. Output, and the shifted mean for the next tick.
         let (action, gait) = if fallback == Fallback::None {
-            let mut a = [0.0; A];
+            let (mut a, g) = split_step(&ws.mu[0]);
             for (j, v) in a.iter_mut().enumerate() {
-                let x = match c.output {
-                    OutputMode::Mean => ws.mu[0][j],
-                    OutputMode::Sample => {
-                        ws.mu[0][j]
-                            + ws.sigma[0][j] * Distribution::<f32>::sample(&StandardNormal, &mut ws.rng)
-                    }
-                };
-                *v = x.clamp(-self.action_clip, self.action_clip);
-            }
-            let mut g = [0.0; G];
-            for (i, v) in g.iter_mut().enumerate() {
-                *v = obs::wrap01(ws.mu[0][A + i]);
+                if c.output == OutputMode::Sample {
+                    *v += ws.sigma[0][j] * Distribution::<f32>::sample(&StandardNormal, &mut ws.rng);
+                }
+                *v = v.clamp(-self.action_clip, self.action_clip);
             }
             (a, g)
         } else {
             (warm_action, warm_gait)
         };
-        for k in 0..h {
-            ws.prev_mu[k] = ws.mu[(k + 1).min(h - 1)];
-        }
+        shift(&ws.mu, &mut ws.prev_mu, h);
         ws.have_prev = fallback == Fallback::None;
         timings.total_ns = now_ns() - t0;
         PlanOutput {
@@ -747,9 +739,7 @@ impl Model {
             o[slot::GAIT].copy_from_slice(&g);
             obs::set_clock(o, phase, g);
             let inp = &mut ws.inp[b * IN..(b + 1) * IN];
-            for j in 0..O {
-                inp[j] = (o[j] - self.mean[j]) * self.inv_std[j];
-            }
+            self.normalised(o, inp);
             inp[O..].copy_from_slice(&x[..A]);
         }
         let Workspace {
@@ -813,9 +803,7 @@ impl Model {
     /// Adds γ^H·V(n(ô_H)) to candidates `first..first + rows`.
     fn terminal(&self, ws: &mut Workspace, first: usize, rows: usize) {
         for b in 0..rows {
-            for j in 0..O {
-                ws.vin[b * O + j] = (ws.obs[b * O + j] - self.mean[j]) * self.inv_std[j];
-            }
+            self.normalised(&ws.obs[b * O..(b + 1) * O], &mut ws.vin[b * O..(b + 1) * O]);
         }
         let discount = self.discount[self.cfg.horizon];
         match self.value.forward(&ws.vin, O, rows, &mut ws.s_value) {
@@ -931,10 +919,16 @@ mod tests {
         let mut o = [0.0; O];
         o[slot::PROJECTED_GRAVITY][2] = -1.0;
         o[slot::GAIT_FREQ.start] = 3.0;
+        // The real history, normalised, as the unfactored policy would read it.
+        let mut history = Vec::new();
         for i in 0..33 {
             o[slot::JOINT_POS][i % 12] = 0.1 * (i % 5) as f32;
             model.push_observation(&mut ws, &o);
+            let mut f = [0.0; O];
+            model.normalise(&o, &mut f);
+            history.extend_from_slice(&f);
         }
+        let history = &history[history.len() - L * O..];
         let input = PlanInput {
             obs: &o,
             clock_phase: 0.3,
@@ -947,15 +941,9 @@ mod tests {
         for copy in 0..p {
             for k in 0..h {
                 // The copy's input at step k: real frames k.., then its k predicted frames.
-                x[..(L - k) * O].copy_from_slice(&ws.history[k * O..]);
+                x[..(L - k) * O].copy_from_slice(&history[k * O..]);
                 x[(L - k) * O..].copy_from_slice(&ws.frames[copy * h * O..(copy * h + k) * O]);
-                let mut s = model.policy.scratch(1);
-                let want = model
-                    .policy
-                    .forward(&x, L * O, 1, &mut s)
-                    .unwrap()
-                    .row(0)
-                    .to_vec();
+                let want = d.policy.forward_reference(&x);
                 let got = &ws.xs[((m + copy) * h + k) * D..((m + copy) * h + k) * D + A];
                 for (g, w) in got.iter().zip(&want) {
                     let w = w.clamp(-model.action_clip, model.action_clip);

@@ -98,11 +98,30 @@ fn the_paper_profile_plans_with_finite_outputs() {
     assert!(t.total_ns >= t.warm_start_ns + t.rollout_ns + t.refit_ns);
 }
 
+/// The unfactored policy on the last 30 normalised frames of `pushed` (the first one
+/// repeated while there are fewer), clipped.
+fn policy_reference(d: &Dreamer, model: &Model, pushed: &[[f32; OBS_DIM]]) -> Vec<f32> {
+    let mut x = Vec::new();
+    for i in 0..30 {
+        let o = &pushed[(pushed.len() + i).saturating_sub(30)];
+        let mut f = [0.0; OBS_DIM];
+        model.normalise(o, &mut f);
+        x.extend_from_slice(&f);
+    }
+    let clip = d.manifest.control.action_clip;
+    d.policy
+        .forward_reference(&x)
+        .iter()
+        .map(|a| a.clamp(-clip, clip))
+        .collect()
+}
+
 #[test]
 fn the_factored_first_policy_layer_equals_the_whole_policy() {
     let d = gaitd_weights::random(9, &[256, 128]).unwrap();
     let model = Model::new(&d, small()).unwrap();
     let mut ws = model.workspace();
+    let mut pushed = Vec::new();
     for i in 0..45 {
         let mut o = observation();
         for (j, v) in o[slot::JOINT_POS].iter_mut().enumerate() {
@@ -110,8 +129,9 @@ fn the_factored_first_policy_layer_equals_the_whole_policy() {
         }
         o[slot::JOINT_VEL][i % 12] = 1.5;
         model.push_observation(&mut ws, &o);
+        pushed.push(o);
         let fast = model.policy_action(&mut ws);
-        let reference = model.policy_action_reference(&mut ws);
+        let reference = policy_reference(&d, &model, &pushed);
         for (a, b) in fast.iter().zip(&reference) {
             assert!(
                 (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
@@ -123,10 +143,7 @@ fn the_factored_first_policy_layer_equals_the_whole_policy() {
     model.reset(&mut ws);
     let o = observation();
     model.push_observation(&mut ws, &o);
-    let (a, b) = (
-        model.policy_action(&mut ws),
-        model.policy_action_reference(&mut ws),
-    );
+    let (a, b) = (model.policy_action(&mut ws), policy_reference(&d, &model, &[o]));
     assert!(a
         .iter()
         .zip(&b)

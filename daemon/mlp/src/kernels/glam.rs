@@ -22,12 +22,7 @@ pub fn gemm(layer: &PackedLayer, x: &[f32], ldx: usize, rows: usize, y: &mut [f3
             let bp = &b[p * NR..(p + 1) * NR];
             let xr = &x[r * ldx..];
             let yr = &mut y[r * ldy + p * NR..];
-            match mr {
-                4 => tile::<4>(xr, ldx, k, wp, bp, yr, ldy),
-                3 => tile::<3>(xr, ldx, k, wp, bp, yr, ldy),
-                2 => tile::<2>(xr, ldx, k, wp, bp, yr, ldy),
-                _ => tile::<1>(xr, ldx, k, wp, bp, yr, ldy),
-            }
+            by_rows!(mr, [4 3 2], tile(xr, ldx, k, wp, bp, yr, ldy));
         }
         r += mr;
     }

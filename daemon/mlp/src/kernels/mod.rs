@@ -3,6 +3,17 @@
 
 use crate::{Kernel, PackedLayer};
 
+/// Calls `tile::<R>(args…)` with the block's row count `rows` as the const generic `R`
+/// (the listed counts, else 1): every remainder block gets a fully unrolled tile.
+macro_rules! by_rows {
+    ($rows:expr, [$($n:literal)*], $tile:ident $args:tt) => {
+        match $rows {
+            $($n => $tile::<$n> $args,)*
+            _ => $tile::<1> $args,
+        }
+    };
+}
+
 pub mod glam;
 pub mod scalar;
 #[cfg(target_arch = "x86_64")]

@@ -27,14 +27,7 @@ pub unsafe fn gemm_avx2(layer: &PackedLayer, x: &[f32], ldx: usize, rows: usize,
             let bp = b.add(p * AVX2_NR);
             let xr = x.add(r * ldx);
             let yr = y.add(r * ldy + p * AVX2_NR);
-            match mr {
-                6 => tile_avx2::<6>(xr, ldx, k, wp, bp, yr, ldy),
-                5 => tile_avx2::<5>(xr, ldx, k, wp, bp, yr, ldy),
-                4 => tile_avx2::<4>(xr, ldx, k, wp, bp, yr, ldy),
-                3 => tile_avx2::<3>(xr, ldx, k, wp, bp, yr, ldy),
-                2 => tile_avx2::<2>(xr, ldx, k, wp, bp, yr, ldy),
-                _ => tile_avx2::<1>(xr, ldx, k, wp, bp, yr, ldy),
-            }
+            by_rows!(mr, [6 5 4 3 2], tile_avx2(xr, ldx, k, wp, bp, yr, ldy));
         }
         r += mr;
     }
@@ -110,22 +103,7 @@ pub unsafe fn gemm_avx512(
             let mr = (rows - r).min(AVX512_MR);
             let xb = xp.add(r * k);
             let yr = y.add(r * ldy + p * AVX512_NR);
-            match mr {
-                14 => tile_avx512::<14>(xb, k, wp, bp, yr, ldy, act),
-                13 => tile_avx512::<13>(xb, k, wp, bp, yr, ldy, act),
-                12 => tile_avx512::<12>(xb, k, wp, bp, yr, ldy, act),
-                11 => tile_avx512::<11>(xb, k, wp, bp, yr, ldy, act),
-                10 => tile_avx512::<10>(xb, k, wp, bp, yr, ldy, act),
-                9 => tile_avx512::<9>(xb, k, wp, bp, yr, ldy, act),
-                8 => tile_avx512::<8>(xb, k, wp, bp, yr, ldy, act),
-                7 => tile_avx512::<7>(xb, k, wp, bp, yr, ldy, act),
-                6 => tile_avx512::<6>(xb, k, wp, bp, yr, ldy, act),
-                5 => tile_avx512::<5>(xb, k, wp, bp, yr, ldy, act),
-                4 => tile_avx512::<4>(xb, k, wp, bp, yr, ldy, act),
-                3 => tile_avx512::<3>(xb, k, wp, bp, yr, ldy, act),
-                2 => tile_avx512::<2>(xb, k, wp, bp, yr, ldy, act),
-                _ => tile_avx512::<1>(xb, k, wp, bp, yr, ldy, act),
-            }
+            by_rows!(mr, [14 13 12 11 10 9 8 7 6 5 4 3 2], tile_avx512(xb, k, wp, bp, yr, ldy, act));
             r += mr;
         }
     }
