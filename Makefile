@@ -5,7 +5,7 @@
 CARGO ?= cargo
 MUJOCO_LIB := third_party/mujoco/lib/libmujoco.so
 
-.PHONY: all setup build demo test lint clean-ipc expert-eval bench shadow-run
+.PHONY: all setup build demo test lint clean-ipc expert-eval bench shadow-run profile readiness fuzz
 
 all: build
 
@@ -47,3 +47,28 @@ bench: setup
 # Five minutes of the realtime profile in shadow mode against the simulator, at 330 Hz.
 shadow-run: setup
 	tools/bench/shadow_run.sh 300
+
+# Every cargo-fuzz target for FUZZ_SECONDS each (nightly and `cargo install cargo-fuzz`; see
+# tools/fuzz/README.md). New inputs go to tools/fuzz/target/corpus; the committed seeds stay.
+FUZZ_CARGO ?= cargo +nightly
+FUZZ_SECONDS ?= 60
+FUZZ_TARGETS := message_validation daemon_config weights_manifest weights_load
+
+fuzz:
+	$(FUZZ_CARGO) fuzz build --fuzz-dir tools/fuzz
+	for t in $(FUZZ_TARGETS); do \
+		mkdir -p tools/fuzz/target/corpus/$$t && \
+		$(FUZZ_CARGO) fuzz run --fuzz-dir tools/fuzz $$t $(CURDIR)/tools/fuzz/target/corpus/$$t \
+			$(CURDIR)/tools/fuzz/corpus/$$t -- -max_total_time=$(FUZZ_SECONDS) || exit 1; \
+	done
+
+# Five minutes of the daemon (shadow mode) and the simulator in real time, recorded by
+# gaitd-profile: report, CSV and figures in target/profile.
+profile: setup
+	tools/profile/realtime_run.sh 300 target/profile
+
+# The hardware-in-the-loop readiness suite against the real processes (release build): report in
+# target/readiness (readiness.md, readiness.json); exits non-zero if a check fails.
+readiness: setup
+	$(CARGO) build --release -p gaitd -p gaitd-sim -p gaitd-weights -p gaitd-readiness
+	target/release/gaitd-readiness --out target/readiness

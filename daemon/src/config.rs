@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use gaitd_planner::PlannerSection;
+pub use gaitd_service::{RealtimeConfig, Scheduler};
 use serde::Deserialize;
 
 /// What drives the robot.
@@ -78,6 +79,8 @@ pub struct Config {
     pub plan_margin_us: u32,
     pub gait: GaitConfig,
     pub planner: PlannerSection,
+    /// Memory locking, scheduling policy and CPU of the control thread.
+    pub realtime: RealtimeConfig,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -111,6 +114,7 @@ impl Default for Config {
                 profile: Some("realtime".into()),
                 ..PlannerSection::default()
             },
+            realtime: RealtimeConfig::default(),
         }
     }
 }
@@ -276,6 +280,9 @@ impl Config {
         )?;
         gaitd_planner::PlannerConfig::from_section(&self.planner)
             .map_err(|e| ConfigError::Planner(e.to_string()))?;
+        self.realtime
+            .validate()
+            .map_err(|(field, value, why)| ConfigError::Invalid { field, value, why })?;
         Ok(())
     }
 
@@ -345,5 +352,21 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("kp_start"), "{e}");
+        let e = Config::from_toml("[realtime]\npriority = 120")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("realtime.priority"), "{e}");
+        let e = Config::from_toml("[realtime]\nscheduler = \"deadline\"")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("deadline"), "{e}");
+    }
+
+    #[test]
+    fn realtime_fields_parse() {
+        let c = Config::from_toml("[realtime]\nscheduler = \"other\"\ncpu = 1\nlock_memory = false").unwrap();
+        assert_eq!(c.realtime.scheduler, Scheduler::Other);
+        assert_eq!(c.realtime.cpu, Some(1));
+        assert!(!c.realtime.lock_memory && !c.realtime.required);
     }
 }

@@ -3,14 +3,17 @@
 //! itself only reads, computes and sends.
 
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
+
+use gaitd_service::Heartbeat;
 
 use gaitd_ipc::{Ipc, IpcError, Listener, Notifier, Publisher, Subscriber, Wake};
 use gaitd_schema::validate::{accept, SeqEvent};
 use gaitd_schema::{operator_mode, LowCmd, LowState, Message, OperatorCmd, SeqTracker, Telemetry};
 
 use crate::config::{Clocking, Config, Mode};
-use crate::controller::{damping, enforce_limits, StandController, TickInput};
+use crate::controller::{damping, enforce_limits, limit_torque, StandController, TickInput};
 use crate::learned::Learned;
 use crate::stats::LoopStats;
 use crate::timer::{monotonic_ns, Schedule, TickTimes};
@@ -21,6 +24,22 @@ use gaitd_planner::Fallback;
 pub struct RunLimits {
     pub max_ticks: Option<u64>,
     pub max_duration: Option<Duration>,
+}
+
+/// Samples read per topic and tick: a publisher that floods cannot stretch the tick (each of
+/// the up to 4 publishers has a queue of 1, so 16 leaves room for them refilling while read).
+const MAX_READS_PER_TICK: usize = 16;
+
+/// What each [`Heartbeat`] status slot holds (the supervisor's STATUS line reads them).
+pub mod status_slot {
+    pub const TICKS: usize = 0;
+    pub const CONTROLLER_STATE: usize = 1;
+    pub const MISSED_DEADLINES: usize = 2;
+    pub const REJECTS: usize = 3;
+    pub const STALE_TICKS: usize = 4;
+    pub const PLAN_FALLBACKS: usize = 5;
+    pub const LOOP_ALLOCATIONS: usize = 6;
+    pub const PEER_RESTARTS: usize = 7;
 }
 
 /// The ports, created once.
@@ -66,6 +85,8 @@ pub struct ControlLoop {
     /// before.
     alloc_base: Option<(u64, u64)>,
     ticks_with_state: u64,
+    /// Proof of life and status for the supervisor thread (atomics only).
+    heartbeat: Arc<Heartbeat>,
 }
 
 impl ControlLoop {
@@ -105,6 +126,7 @@ impl ControlLoop {
             ws,
             alloc_base: None,
             ticks_with_state: 0,
+            heartbeat: Arc::new(Heartbeat::new()),
         };
         // The first publish on a thread sets up its sample-handle pool (gaitd-ipc): do it
         // here, with a damping command (what the first tick sends anyway) and an empty
@@ -117,6 +139,11 @@ impl ControlLoop {
 
     pub fn stats(&self) -> &LoopStats {
         &self.ws.stats
+    }
+
+    /// The loop's heartbeat: it beats every pass and turns ready with the first valid state.
+    pub fn heartbeat(&self) -> Arc<Heartbeat> {
+        Arc::clone(&self.heartbeat)
     }
 
     /// Runs until `shutdown` is set or a limit is reached, then sends damping and returns.
@@ -161,6 +188,7 @@ impl ControlLoop {
                     self.ws.stats.missed_deadlines += wake.skipped;
                     self.receive_state();
                     self.tick(wake.woke_ns, wake.deadline_ns, schedule.period_ns())?;
+                    self.heartbeat.beat();
                 }
                 self.shutdown_damping(Some(&mut schedule))
             }
@@ -172,16 +200,18 @@ impl ControlLoop {
                         let now = monotonic_ns();
                         self.tick(now, 0, 0)?;
                     }
+                    self.heartbeat.beat();
                 }
                 self.shutdown_damping(None)
             }
         }
     }
 
-    /// Drains the state subscriber; true if a new valid state arrived.
+    /// Drains the state subscriber, at most [`MAX_READS_PER_TICK`] samples; true if a new valid
+    /// state arrived.
     fn receive_state(&mut self) -> bool {
         let mut fresh = false;
-        loop {
+        for _ in 0..MAX_READS_PER_TICK {
             match self.ports.state_sub.try_recv() {
                 Ok(Some(msg)) => match accept(&msg, &mut self.ws.state_seq) {
                     Ok(ev) => {
@@ -207,7 +237,10 @@ impl ControlLoop {
     }
 
     fn receive_operator(&mut self) {
-        while let Ok(Some(msg)) = self.ports.operator_sub.try_recv() {
+        for _ in 0..MAX_READS_PER_TICK {
+            let Ok(Some(msg)) = self.ports.operator_sub.try_recv() else {
+                break;
+            };
             match accept(&msg, &mut self.ws.operator_seq) {
                 Ok(_) => self.ws.operator = msg,
                 Err(r) => self.ws.stats.reject(r.reason()),
@@ -272,6 +305,9 @@ impl ControlLoop {
                 self.walking = false;
                 l.reset();
             }
+        }
+        if have_state {
+            limit_torque(&mut ws.cmd, &ws.state);
         }
         ws.cmd.state_seq = if have_state { ws.state.header.seq } else { 0 };
         self.ports.cmd_pub.publish(&mut ws.cmd)?;
@@ -350,6 +386,18 @@ impl ControlLoop {
         st.ticks += 1;
         st.last_ns = sent_ns;
         ws.prev_wake_ns = woke_ns;
+        let hb = &self.heartbeat;
+        if have_state {
+            hb.set_ready();
+        }
+        hb.set(status_slot::TICKS, st.ticks);
+        hb.set(status_slot::CONTROLLER_STATE, t.controller_state as u64);
+        hb.set(status_slot::MISSED_DEADLINES, st.missed_deadlines);
+        hb.set(status_slot::REJECTS, st.rejects.iter().map(|&r| r as u64).sum());
+        hb.set(status_slot::STALE_TICKS, st.stale_state_ticks);
+        hb.set(status_slot::PLAN_FALLBACKS, st.plan_fallbacks);
+        hb.set(status_slot::LOOP_ALLOCATIONS, t.loop_allocations as u64);
+        hb.set(status_slot::PEER_RESTARTS, st.peer_restarts);
         // Count from one second after the first state. iceoryx2 allocates when a port connects
         // to a newly started peer (never per message), and a simulator starting after the
         // daemon finishes creating its ports within its first ticks.
@@ -376,6 +424,9 @@ impl ControlLoop {
                 std::thread::sleep(Duration::from_nanos(self.cfg.period_ns()));
             }
             damping(&mut self.ws.cmd, self.cfg.damping_kd);
+            if self.ws.have_state() {
+                limit_torque(&mut self.ws.cmd, &self.ws.state);
+            }
             self.ws.cmd.state_seq = self.ws.state.header.seq;
             self.ports.cmd_pub.publish(&mut self.ws.cmd)?;
             self.ports.cmd_ready.notify()?;

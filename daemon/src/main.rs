@@ -1,7 +1,13 @@
 //! `gaitd`: the control daemon.
 //!
 //! Exit codes: 0 clean stop (signal or run limit), 1 runtime failure, 2 bad command line,
-//! config or weights, 3 IPC set-up failure (including a schema mismatch with a peer).
+//! config or weights, 3 IPC set-up failure (including a schema mismatch with a peer),
+//! 4 another gaitd already runs on this service prefix, 5 real-time set-up required by the
+//! config but not permitted.
+//!
+//! Under systemd (`Type=notify`) it sends READY once the weights are loaded, the services are
+//! open and the first valid state is in; a STATUS line every second; WATCHDOG pings from the
+//! supervisor thread while the loop's heartbeat advances; STOPPING when shutdown starts.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -11,8 +17,11 @@ use std::time::Duration;
 
 use clap::Parser;
 use gaitd::config::{Clocking, Config, Mode};
-use gaitd::control_loop::{ControlLoop, RunLimits};
+use gaitd::control_loop::{status_slot, ControlLoop, RunLimits};
 use gaitd::learned::Learned;
+use gaitd_service::heartbeat::Heartbeat;
+use gaitd_service::supervisor::Liveness;
+use gaitd_service::{Supervisor, SupervisorOptions, Systemd};
 
 // Counts heap operations inside the control loop (reported in the summary and telemetry).
 #[global_allocator]
@@ -24,7 +33,12 @@ static ALLOC: gaitd::alloc_count::CountingAlloc = gaitd::alloc_count::CountingAl
     version,
     about = "Real-time Go1 control daemon",
     after_help = "Exit codes: 0 clean stop (signal or run limit), 1 runtime failure, 2 bad command line, \
-                  config or weights, 3 shared-memory set-up failure (a schema mismatch with a peer included)."
+                  config or weights, 3 shared-memory set-up failure (a schema mismatch with a peer included), \
+                  4 another gaitd already runs on this service prefix, 5 real-time set-up required \
+                  ([realtime] required = true) but not permitted.\n\n\
+                  Under systemd (Type=notify): READY after the weights, the services and the first \
+                  state; STATUS every second; WATCHDOG while the loop's heartbeat advances; STOPPING \
+                  on shutdown."
 )]
 struct Cli {
     /// Config file (TOML); defaults apply to every missing field.
@@ -128,6 +142,14 @@ fn main() -> ExitCode {
     }
 
     let prefix = cli.prefix.unwrap_or_else(gaitd_ipc::prefix_from_env);
+    // Before any port exists: a second daemon must not publish a single command.
+    let _instance = match gaitd_service::instance::acquire("gaitd", &prefix) {
+        Ok(l) => l,
+        Err(e) => {
+            tracing::error!("{e}");
+            return ExitCode::from(4);
+        }
+    };
     let ipc = match gaitd_ipc::Ipc::new(&prefix, "gaitd") {
         Ok(i) => i,
         Err(e) => {
@@ -154,6 +176,37 @@ fn main() -> ExitCode {
             return ExitCode::from(3);
         }
     };
+    // The supervisor starts before the real-time set-up so it stays a normal thread.
+    let mode = format!("{:?}", cfg.mode).to_lowercase();
+    let mut status = StatusLine::new(mode, planner.clone(), cfg.rate_hz);
+    let rt_summary = Arc::new(std::sync::OnceLock::<String>::new());
+    let rt_for_status = Arc::clone(&rt_summary);
+    let supervisor = match Supervisor::spawn(
+        control.heartbeat(),
+        Arc::clone(&shutdown),
+        SupervisorOptions::from_env(),
+        Systemd,
+        move |hb, live| status.line(hb, live, rt_for_status.get().map(String::as_str)),
+    ) {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::error!("cannot start the supervisor thread: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    // Everything is allocated: lock memory and raise this (the loop's) thread.
+    let rt = gaitd_service::realtime::apply(&cfg.realtime);
+    rt.log();
+    let _ = rt_summary.set(rt.summary());
+    if cfg.realtime.required && !rt.all_ok() {
+        let failed: Vec<&str> = rt.failures().map(|s| s.what).collect();
+        tracing::error!(
+            "real-time set-up is required ([realtime] required = true) but {} failed",
+            failed.join(", ")
+        );
+        supervisor.stop();
+        return ExitCode::from(5);
+    }
     tracing::info!(
         prefix = %prefix,
         clocking = ?cfg.clocking,
@@ -161,9 +214,11 @@ fn main() -> ExitCode {
         stand_height_m = cfg.stand.height_m,
         mode = ?cfg.mode,
         planner = planner.as_deref().unwrap_or("none"),
+        realtime = %rt.summary(),
         "gaitd running"
     );
     let result = control.run(&shutdown, limits);
+    supervisor.stop();
     print!("{}", control.stats().summary());
     match result {
         Ok(()) => {
@@ -174,5 +229,65 @@ fn main() -> ExitCode {
             tracing::error!("loop failed: {e}");
             ExitCode::from(1)
         }
+    }
+}
+
+/// The STATUS line systemd shows (`systemctl status gaitd`), made by the supervisor thread.
+struct StatusLine {
+    mode: String,
+    planner: Option<String>,
+    rate_hz: f64,
+    last: Option<(std::time::Instant, u64)>,
+}
+
+impl StatusLine {
+    fn new(mode: String, planner: Option<String>, rate_hz: f64) -> Self {
+        StatusLine {
+            mode,
+            planner,
+            rate_hz,
+            last: None,
+        }
+    }
+
+    fn line(&mut self, hb: &Heartbeat, live: Liveness, realtime: Option<&str>) -> String {
+        use gaitd_schema::controller_state as cs;
+        let ticks = hb.get(status_slot::TICKS);
+        let now = std::time::Instant::now();
+        let rate = match self.last {
+            Some((t, n)) if now > t => (ticks - n.min(ticks)) as f64 / (now - t).as_secs_f64(),
+            _ => 0.0,
+        };
+        self.last = Some((now, ticks));
+        if live.stalled {
+            return format!(
+                "control loop stalled for {} ms after {ticks} ticks",
+                live.silent_for.as_millis()
+            );
+        }
+        if !hb.is_ready() {
+            return format!("waiting for the first robot state ({} mode)", self.mode);
+        }
+        let state = match hb.get(status_slot::CONTROLLER_STATE) as u32 {
+            cs::WAITING => "waiting",
+            cs::STANDING_UP => "standing up",
+            cs::STANDING => "standing",
+            cs::DAMPING => "damping",
+            cs::ESTOP => "E-STOP latched",
+            cs::WALKING => "walking",
+            _ => "unknown",
+        };
+        format!(
+            "{state}; {rate:.1}/{:.0} Hz; {ticks} ticks; missed {}; rejected {}; stale {}; fallbacks {}; loop allocations {}; {} mode{}; {}",
+            self.rate_hz,
+            hb.get(status_slot::MISSED_DEADLINES),
+            hb.get(status_slot::REJECTS),
+            hb.get(status_slot::STALE_TICKS),
+            hb.get(status_slot::PLAN_FALLBACKS),
+            hb.get(status_slot::LOOP_ALLOCATIONS),
+            self.mode,
+            self.planner.as_ref().map(|p| format!(" ({p})")).unwrap_or_default(),
+            realtime.unwrap_or("real-time set-up pending"),
+        )
     }
 }

@@ -16,7 +16,7 @@ mod write;
 pub use error::WeightsError;
 pub use manifest::{Control, FieldSpec, Manifest, NetworkSpec, Normalisation, ObservationSpec, RewardSpec};
 pub use network::{Activation, Layer, Network, Role};
-pub use write::{random, random_manifest, write, write_random, Summary};
+pub use write::{random, random_manifest, serialise_tensors, write, write_random, Summary};
 
 pub const FORMAT: &str = "gaitd-dreamer";
 pub const FORMAT_VERSION: u32 = 1;

@@ -228,7 +228,8 @@ fn invalid(field: String, why: String) -> WeightsError {
 }
 
 /// Checks the networks against the manifest and serialises them.
-fn serialise_tensors(manifest: &Manifest, networks: &[&Network]) -> Result<Vec<u8>, WeightsError> {
+/// The safetensors file of `networks` (one per role) in memory, as `write` writes it.
+pub fn serialise_tensors(manifest: &Manifest, networks: &[&Network]) -> Result<Vec<u8>, WeightsError> {
     let mut by_role = BTreeMap::new();
     for &net in networks {
         let role = Role::from_name(&net.name).ok_or_else(|| WeightsError::UnknownNetwork {

@@ -9,6 +9,7 @@ use anyhow::anyhow;
 use gaitd_ipc::{monotonic_ns, sleep_until, Ipc, Listener, Notifier, Publisher, Subscriber, Wake};
 use gaitd_schema::validate::accept;
 use gaitd_schema::{LowCmd, LowState, Message, OperatorCmd, SeqTracker, SimTruth};
+use gaitd_service::Heartbeat;
 use gaitd_sim::env::Go1Env;
 use gaitd_sim::episode_log::EpisodeLog;
 use gaitd_sim::model::Go1Model;
@@ -48,6 +49,15 @@ pub struct Bridge {
     state_period_s: f64,
     cmd_timeout_s: f64,
     late_ns: u64,
+    /// Proof of life for the supervisor thread (atomics only).
+    pub heartbeat: Arc<Heartbeat>,
+}
+
+/// What each heartbeat status slot holds.
+pub mod status_slot {
+    pub const TICKS: usize = 0;
+    pub const SIM_TIME_MS: usize = 1;
+    pub const FALLEN: usize = 2;
 }
 
 impl Bridge {
@@ -92,6 +102,7 @@ impl Bridge {
             state_period_s: 1.0 / cli.state_rate_hz,
             cmd_timeout_s: cli.cmd_timeout_ms * 1e-3,
             late_ns: (cli.late_ms * 1e6) as u64,
+            heartbeat: Arc::new(Heartbeat::new()),
         })
     }
 
@@ -133,6 +144,10 @@ impl Bridge {
     fn end_tick(&mut self) -> Result<(), Failure> {
         self.tick += 1;
         self.env.fill_truth(&mut self.truth);
+        self.heartbeat.set(status_slot::TICKS, self.tick);
+        self.heartbeat
+            .set(status_slot::SIM_TIME_MS, (self.truth.sim_time_s * 1e3) as u64);
+        self.heartbeat.set(status_slot::FALLEN, self.truth.fallen as u64);
         let _ = self.ports.truth_pub.publish(&mut self.truth);
         self.summary.record_tick(&self.truth);
         if let Some(log) = self.log.as_mut() {
@@ -176,6 +191,7 @@ impl Bridge {
                     .cmd_ready
                     .wait(Duration::from_millis(20))
                     .map_err(|e| fail(1)(e.into()))?;
+                self.heartbeat.beat();
                 if self.receive_commands().is_some_and(|s| s >= first_seq) {
                     break;
                 }
@@ -241,6 +257,7 @@ impl Bridge {
             }
             self.apply_pushes();
             self.env.step_substep();
+            self.heartbeat.beat();
             k += 1;
             if self.env.time() + 1e-9 >= next_state_t {
                 self.publish_state()?;

@@ -4,7 +4,11 @@
 //!
 //! Exit codes: 0 scenario finished or stopped by a signal, 1 runtime failure (for example no
 //! command in lockstep within the timeout), 2 bad command line, scenario or model, 3 IPC set-up
-//! failure (including a schema mismatch with a peer).
+//! failure (including a schema mismatch with a peer), 4 another simulator already runs on this
+//! service prefix.
+//!
+//! Under systemd (`Type=notify`) it sends READY once its services are open, STATUS every
+//! second, WATCHDOG while its stepping loop advances, STOPPING on shutdown.
 
 mod bridge;
 mod summary;
@@ -24,7 +28,7 @@ use gaitd_sim::scenario::Scenario;
     about = "Go1 MuJoCo simulator process",
     after_help = "Exit codes: 0 scenario finished or stopped by SIGINT/SIGTERM, 1 runtime failure, 2 bad \
                   command line, scenario or model, 3 shared-memory set-up failure (a schema mismatch \
-                  with a peer included)."
+                  with a peer included), 4 another simulator already runs on this service prefix."
 )]
 pub struct Cli {
     /// Scenario file (TOML); without one the built-in default scenario runs.
@@ -146,14 +150,43 @@ fn run(cli: Cli) -> Result<(), Failure> {
         signal_hook::flag::register(sig, Arc::clone(&shutdown)).map_err(|e| fail(1)(e.into()))?;
     }
     let prefix = cli.prefix.clone().unwrap_or_else(gaitd_ipc::prefix_from_env);
+    // Two robots on one prefix would publish two interleaved state streams.
+    let _instance = gaitd_service::instance::acquire("gaitd-sim", &prefix).map_err(|e| fail(4)(e.into()))?;
     let ipc = gaitd_ipc::Ipc::new(&prefix, "gaitd-sim").map_err(|e| fail(3)(e.into()))?;
     let mut bridge = bridge::Bridge::new(&cli, &scenario, model, &ipc)?;
+    bridge.heartbeat.set_ready();
+    let lockstep = cli.lockstep;
+    let supervisor = gaitd_service::Supervisor::spawn(
+        Arc::clone(&bridge.heartbeat),
+        Arc::clone(&shutdown),
+        gaitd_service::SupervisorOptions::from_env(),
+        gaitd_service::Systemd,
+        move |hb, live| {
+            use bridge::status_slot as s;
+            if live.stalled {
+                return format!("stepping stalled for {} ms", live.silent_for.as_millis());
+            }
+            format!(
+                "{}; {} ticks; simulated {:.1} s{}",
+                if lockstep { "lockstep" } else { "real time" },
+                hb.get(s::TICKS),
+                hb.get(s::SIM_TIME_MS) as f64 * 1e-3,
+                if hb.get(s::FALLEN) != 0 {
+                    "; robot fallen"
+                } else {
+                    ""
+                }
+            )
+        },
+    )
+    .map_err(|e| fail(1)(e.into()))?;
     tracing::info!(prefix = %prefix, lockstep = cli.lockstep, duration_s = scenario.duration_s, "gaitd-sim running");
     let result = if cli.lockstep {
         bridge.run_lockstep(&shutdown, cli.lockstep_timeout_s)
     } else {
         bridge.run_realtime(&shutdown)
     };
+    supervisor.stop();
     let finished = bridge.finish();
     print!("{}", bridge.summary());
     result?;

@@ -1,0 +1,3 @@
+fn main() -> std::process::ExitCode {
+    gaitd_readiness::main_entry()
+}

@@ -1,0 +1,186 @@
+//! The machine's own stalls, measured beside the daemon: one thread pinned to each CPU,
+//! SCHED_FIFO 99 when permitted, waking on an absolute grid of the control period and
+//! recording every wake-up that came 1 ms or more late. A deadline the daemon missed while a
+//! probe on some CPU was held off too was lost to the machine (hypervisor, kernel), not to the
+//! loop: the probe does nothing but sleep.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+
+/// Lateness recorded, ns.
+pub const THRESHOLD_NS: u64 = 1_000_000;
+const PRIORITY: i32 = 99;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stall {
+    pub cpu: usize,
+    /// When the probe finally woke, CLOCK_MONOTONIC ns.
+    pub woke_ns: u64,
+    pub late_ns: u64,
+}
+
+impl Stall {
+    /// The interval the probe could not run in.
+    pub fn span(&self) -> (u64, u64) {
+        (self.woke_ns.saturating_sub(self.late_ns), self.woke_ns)
+    }
+}
+
+pub struct StallProbe {
+    stop: Arc<AtomicBool>,
+    threads: Vec<JoinHandle<()>>,
+    stalls: Arc<Mutex<Vec<Stall>>>,
+    /// Every probe thread got SCHED_FIFO (its lateness is then the machine's, not CFS's).
+    pub realtime: bool,
+    pub cpus: Vec<usize>,
+    pub started_ns: u64,
+}
+
+/// CPUs this process may run on.
+fn allowed_cpus() -> Vec<usize> {
+    // SAFETY: sched_getaffinity writes into the set we own; CPU_ISSET only reads it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return vec![0];
+        }
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|c| libc::CPU_ISSET(*c, &set))
+            .collect()
+    }
+}
+
+impl StallProbe {
+    pub fn start(period_ns: u64) -> StallProbe {
+        let stop = Arc::new(AtomicBool::new(false));
+        let stalls = Arc::new(Mutex::new(Vec::new()));
+        let cpus = allowed_cpus();
+        let (tx, rx) = std::sync::mpsc::channel::<bool>();
+        let mut threads = Vec::new();
+        for &cpu in &cpus {
+            let (stop, stalls, tx) = (Arc::clone(&stop), Arc::clone(&stalls), tx.clone());
+            let t = std::thread::Builder::new()
+                .name(format!("stall-probe-{cpu}"))
+                .spawn(move || probe(cpu, period_ns, &stop, &stalls, tx));
+            if let Ok(t) = t {
+                threads.push(t);
+            }
+        }
+        drop(tx);
+        let realtime = rx
+            .iter()
+            .take(threads.len())
+            .fold(!threads.is_empty(), |a, rt| a && rt);
+        StallProbe {
+            stop,
+            threads,
+            stalls,
+            realtime,
+            cpus,
+            started_ns: gaitd_ipc::monotonic_ns(),
+        }
+    }
+
+    pub fn stalls(&self) -> Vec<Stall> {
+        self.stalls.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+
+    pub fn stop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for StallProbe {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+fn probe(
+    cpu: usize,
+    period_ns: u64,
+    stop: &AtomicBool,
+    stalls: &Mutex<Vec<Stall>>,
+    ready: std::sync::mpsc::Sender<bool>,
+) {
+    // SAFETY: affinity and policy of the calling thread only, on data we own.
+    let realtime = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+        let param = libc::sched_param {
+            sched_priority: PRIORITY,
+        };
+        libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) == 0
+    };
+    let _ = ready.send(realtime);
+    gaitd_ipc::tighten_timer_slack();
+    let mut next = gaitd_ipc::monotonic_ns() + period_ns;
+    while !stop.load(Ordering::Relaxed) {
+        gaitd_ipc::sleep_until(next);
+        let now = gaitd_ipc::monotonic_ns();
+        if now >= next + THRESHOLD_NS {
+            if let Ok(mut s) = stalls.lock() {
+                s.push(Stall {
+                    cpu,
+                    woke_ns: now,
+                    late_ns: now - next,
+                });
+            }
+        }
+        next += period_ns;
+        if next <= now {
+            next = now + period_ns - (now - next) % period_ns;
+        }
+    }
+}
+
+/// The stall that overlaps [from_ns, to_ns] most, if any.
+pub fn overlapping(stalls: &[Stall], from_ns: u64, to_ns: u64) -> Option<&Stall> {
+    stalls
+        .iter()
+        .filter(|s| {
+            let (a, b) = s.span();
+            a <= to_ns && b >= from_ns
+        })
+        .max_by_key(|s| s.late_ns)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overlap_finds_the_stall_that_covers_an_interval() {
+        let s = [
+            Stall {
+                cpu: 0,
+                woke_ns: 10_000_000,
+                late_ns: 4_000_000,
+            },
+            Stall {
+                cpu: 1,
+                woke_ns: 12_000_000,
+                late_ns: 9_000_000,
+            },
+        ];
+        assert_eq!(overlapping(&s, 5_000_000, 7_000_000).unwrap().cpu, 1);
+        assert_eq!(overlapping(&s, 11_000_000, 11_500_000).unwrap().cpu, 1);
+        assert!(overlapping(&s, 12_500_000, 13_000_000).is_none());
+        assert!(overlapping(&s, 0, 2_000_000).is_none());
+    }
+
+    #[test]
+    fn an_idle_probe_runs_and_stops() {
+        let mut p = StallProbe::start(1_000_000);
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        p.stop();
+        assert!(!p.cpus.is_empty());
+        // Stalls may or may not happen here; the probe must just have stopped cleanly.
+        let _ = p.stalls();
+    }
+}
