@@ -68,7 +68,10 @@ profile: setup
 	tools/profile/realtime_run.sh 300 target/profile
 
 # The hardware-in-the-loop readiness suite against the real processes (release build): report in
-# target/readiness (readiness.md, readiness.json); exits non-zero if a check fails.
+# target/readiness (readiness.md, readiness.json); exits non-zero if a check fails. Where
+# SCHED_FIFO is permitted the processes run as the units run them: daemon FIFO 80 on CPU 1,
+# simulator FIFO 79 on CPU 0.
 readiness: setup
 	$(CARGO) build --release -p gaitd -p gaitd-sim -p gaitd-weights -p gaitd-readiness
-	target/release/gaitd-readiness --out target/readiness
+	target/release/gaitd-readiness --out target/readiness \
+	    $$(chrt -f 80 true 2>/dev/null && echo --rt-priority 80 --daemon-cpu 1 --sim-cpu 0)
