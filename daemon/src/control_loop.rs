@@ -39,7 +39,6 @@ pub mod status_slot {
     pub const STALE_TICKS: usize = 4;
     pub const PLAN_FALLBACKS: usize = 5;
     pub const LOOP_ALLOCATIONS: usize = 6;
-    pub const PEER_RESTARTS: usize = 7;
 }
 
 /// The ports, created once.
@@ -50,6 +49,19 @@ struct Ports {
     telemetry_pub: Publisher<Telemetry>,
     cmd_ready: Notifier,
     state_ready: Listener,
+}
+
+impl Ports {
+    /// The last step of every command: torque-limited at the state it answers (when there is
+    /// one), stamped with that state's sequence number, published and announced.
+    fn send(&mut self, cmd: &mut LowCmd, state: Option<&LowState>) -> Result<(), IpcError> {
+        if let Some(s) = state {
+            limit_torque(cmd, s);
+        }
+        cmd.state_seq = state.map_or(0, |s| s.header.seq);
+        self.cmd_pub.publish(cmd)?;
+        self.cmd_ready.notify()
+    }
 }
 
 /// One loop's mutable data, preallocated (the mjData of the daemon).
@@ -306,12 +318,7 @@ impl ControlLoop {
                 l.reset();
             }
         }
-        if have_state {
-            limit_torque(&mut ws.cmd, &ws.state);
-        }
-        ws.cmd.state_seq = if have_state { ws.state.header.seq } else { 0 };
-        self.ports.cmd_pub.publish(&mut ws.cmd)?;
-        self.ports.cmd_ready.notify()?;
+        self.ports.send(&mut ws.cmd, have_state.then_some(&ws.state))?;
         let sent_ns = ws.cmd.header.stamp_ns;
         let late = period_ns > 0 && sent_ns > deadline_ns + period_ns;
         if late {
@@ -397,7 +404,6 @@ impl ControlLoop {
         hb.set(status_slot::STALE_TICKS, st.stale_state_ticks);
         hb.set(status_slot::PLAN_FALLBACKS, st.plan_fallbacks);
         hb.set(status_slot::LOOP_ALLOCATIONS, t.loop_allocations as u64);
-        hb.set(status_slot::PEER_RESTARTS, st.peer_restarts);
         // Count from one second after the first state. iceoryx2 allocates when a port connects
         // to a newly started peer (never per message), and a simulator starting after the
         // daemon finishes creating its ports within its first ticks.
@@ -424,12 +430,8 @@ impl ControlLoop {
                 std::thread::sleep(Duration::from_nanos(self.cfg.period_ns()));
             }
             damping(&mut self.ws.cmd, self.cfg.damping_kd);
-            if self.ws.have_state() {
-                limit_torque(&mut self.ws.cmd, &self.ws.state);
-            }
-            self.ws.cmd.state_seq = self.ws.state.header.seq;
-            self.ports.cmd_pub.publish(&mut self.ws.cmd)?;
-            self.ports.cmd_ready.notify()?;
+            let state = self.ws.have_state().then_some(&self.ws.state);
+            self.ports.send(&mut self.ws.cmd, state)?;
         }
         Ok(())
     }

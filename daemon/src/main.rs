@@ -176,17 +176,26 @@ fn main() -> ExitCode {
             return ExitCode::from(3);
         }
     };
-    // The supervisor starts before the real-time set-up so it stays a normal thread.
+    // Everything is allocated: lock memory and raise this (the loop's) thread. The supervisor
+    // thread spawned next puts itself back on the normal scheduler.
+    let rt = gaitd_service::realtime::apply(&cfg.realtime);
+    rt.log();
+    if cfg.realtime.required && !rt.all_ok() {
+        let failed: Vec<&str> = rt.failures().map(|s| s.what).collect();
+        tracing::error!(
+            "real-time set-up is required ([realtime] required = true) but {} failed",
+            failed.join(", ")
+        );
+        return ExitCode::from(5);
+    }
     let mode = format!("{:?}", cfg.mode).to_lowercase();
-    let mut status = StatusLine::new(mode, planner.clone(), cfg.rate_hz);
-    let rt_summary = Arc::new(std::sync::OnceLock::<String>::new());
-    let rt_for_status = Arc::clone(&rt_summary);
+    let mut status = StatusLine::new(mode, planner.clone(), cfg.rate_hz, rt.summary());
     let supervisor = match Supervisor::spawn(
         control.heartbeat(),
         Arc::clone(&shutdown),
         SupervisorOptions::from_env(),
         Systemd,
-        move |hb, live| status.line(hb, live, rt_for_status.get().map(String::as_str)),
+        move |hb, live| status.line(hb, live),
     ) {
         Ok(s) => s,
         Err(e) => {
@@ -194,19 +203,6 @@ fn main() -> ExitCode {
             return ExitCode::from(1);
         }
     };
-    // Everything is allocated: lock memory and raise this (the loop's) thread.
-    let rt = gaitd_service::realtime::apply(&cfg.realtime);
-    rt.log();
-    let _ = rt_summary.set(rt.summary());
-    if cfg.realtime.required && !rt.all_ok() {
-        let failed: Vec<&str> = rt.failures().map(|s| s.what).collect();
-        tracing::error!(
-            "real-time set-up is required ([realtime] required = true) but {} failed",
-            failed.join(", ")
-        );
-        supervisor.stop();
-        return ExitCode::from(5);
-    }
     tracing::info!(
         prefix = %prefix,
         clocking = ?cfg.clocking,
@@ -237,20 +233,23 @@ struct StatusLine {
     mode: String,
     planner: Option<String>,
     rate_hz: f64,
+    /// What the real-time set-up achieved.
+    realtime: String,
     last: Option<(std::time::Instant, u64)>,
 }
 
 impl StatusLine {
-    fn new(mode: String, planner: Option<String>, rate_hz: f64) -> Self {
+    fn new(mode: String, planner: Option<String>, rate_hz: f64, realtime: String) -> Self {
         StatusLine {
             mode,
             planner,
             rate_hz,
+            realtime,
             last: None,
         }
     }
 
-    fn line(&mut self, hb: &Heartbeat, live: Liveness, realtime: Option<&str>) -> String {
+    fn line(&mut self, hb: &Heartbeat, live: Liveness) -> String {
         use gaitd_schema::controller_state as cs;
         let ticks = hb.get(status_slot::TICKS);
         let now = std::time::Instant::now();
@@ -287,7 +286,7 @@ impl StatusLine {
             hb.get(status_slot::LOOP_ALLOCATIONS),
             self.mode,
             self.planner.as_ref().map(|p| format!(" ({p})")).unwrap_or_default(),
-            realtime.unwrap_or("real-time set-up pending"),
+            self.realtime,
         )
     }
 }

@@ -79,6 +79,15 @@ pub fn workspace_root() -> PathBuf {
         .to_path_buf()
 }
 
+/// The path of a scenario file of `sim/scenarios/`, as a command-line argument.
+pub fn scenario(name: &str) -> String {
+    workspace_root()
+        .join("sim/scenarios")
+        .join(name)
+        .display()
+        .to_string()
+}
+
 /// A child process that is killed and reaped when dropped, so a failing test leaves nothing
 /// running (an unreaped child keeps its iceoryx2 node looking alive).
 pub struct Proc {

@@ -4,15 +4,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use gaitd_e2e::{unique_prefix, Output, Proc, Scratch};
-
-fn scenario(name: &str) -> String {
-    gaitd_e2e::workspace_root()
-        .join("sim/scenarios")
-        .join(name)
-        .display()
-        .to_string()
-}
+use gaitd_e2e::{scenario, unique_prefix, Output, Proc, Scratch};
 
 fn random_weights(dir: &Path) {
     gaitd_weights::write_random(dir, 1, &gaitd_weights::PAPER_HIDDEN).unwrap();

@@ -3,19 +3,12 @@
 use std::path::Path;
 use std::time::Duration;
 
-use gaitd_e2e::{minimal_go1_mjcf, unique_prefix, Csv, Output, Proc, Scratch};
+use gaitd_e2e::{minimal_go1_mjcf, scenario, unique_prefix, Csv, Output, Proc, Scratch};
 
 /// Episode-log column of the trunk height (see sim/README.md).
 const TRUNK_Z: &str = "truth_base_pos_z";
 /// The daemon's default stand height, m.
 const STAND_HEIGHT: f64 = 0.28;
-
-fn stand_scenario() -> String {
-    gaitd_e2e::workspace_root()
-        .join("sim/scenarios/stand.toml")
-        .display()
-        .to_string()
-}
 
 /// Runs the simulator and the daemon in lockstep for `duration` s and returns the log.
 fn lockstep_run(test: &str, duration: &str, log: &Path) -> String {
@@ -28,7 +21,7 @@ fn lockstep_run(test: &str, duration: &str, log: &Path) -> String {
             "--prefix",
             &prefix,
             "--scenario",
-            &stand_scenario(),
+            &scenario("stand.toml"),
             "--duration",
             duration,
             "--log",
@@ -252,7 +245,7 @@ fn realtime_run(test: &str, duration: f64, stop: Option<(i32, f64)>) -> (Output,
             "--prefix",
             &prefix,
             "--scenario",
-            &stand_scenario(),
+            &scenario("stand.toml"),
             "--duration",
             &duration,
             "--log",
@@ -374,7 +367,7 @@ fn the_daemon_survives_a_simulator_restart_and_stands_the_new_robot() {
     let log = dir.path("second.csv");
     let prefix = unique_prefix("restart");
     let daemon = Proc::spawn("gaitd", &["--prefix", &prefix]);
-    let scenario = stand_scenario();
+    let scenario = scenario("stand.toml");
     let run = |duration: &str, log: Option<&str>| {
         let mut args = vec![
             "--prefix",

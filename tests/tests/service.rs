@@ -5,7 +5,7 @@ use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use gaitd_e2e::{bin, unique_prefix, workspace_root, Proc, Scratch};
+use gaitd_e2e::{bin, scenario, unique_prefix, workspace_root, Proc, Scratch};
 
 /// A notify socket like systemd's: every datagram the service sends, one string per message.
 struct NotifySocket {
@@ -62,13 +62,6 @@ impl NotifySocket {
     }
 }
 
-fn stand_scenario() -> String {
-    workspace_root()
-        .join("sim/scenarios/stand.toml")
-        .display()
-        .to_string()
-}
-
 /// The daemon under a (simulated) service manager: pings while its loop runs, READY only once
 /// a robot state is in, STATUS lines that say what it does, STOPPING on SIGTERM. The simulator
 /// speaks the same protocol.
@@ -98,7 +91,7 @@ fn the_daemon_and_the_simulator_speak_sd_notify_on_a_real_socket() {
     );
 
     let sim_env = sim_sock.env();
-    let scenario = stand_scenario();
+    let scenario = scenario("stand.toml");
     let sim = Proc::spawn_env(
         "gaitd-sim",
         &["--prefix", &prefix, "--scenario", &scenario, "--duration", "30"],

@@ -8,18 +8,8 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 secs="${1:-300}"
 shift || true
-make -s setup
-cargo build --release -q -p gaitd -p gaitd-sim -p gaitd-weights
-weights=target/weights-random
-if [ ! -f "$weights/manifest.toml" ]; then
-    target/release/gaitd-weights random --out "$weights"
-fi
-rt_daemon=() rt_sim=()
-if chrt -f 80 true 2>/dev/null; then
-    rt_daemon=(chrt -f 80) rt_sim=(chrt -f 70)
-else
-    echo "shadow_run: SCHED_FIFO not permitted here; running at normal priority" >&2
-fi
+extra_packages=()
+source tools/bench/realtime_setup.sh
 prefix="gaitd-shadow-$$"
 taskset -c 0 "${rt_sim[@]}" target/release/gaitd-sim --prefix "$prefix" \
     --scenario sim/scenarios/stand.toml --duration "$((secs + 5))" > /dev/null &

@@ -11,18 +11,8 @@ cd "$(dirname "$0")/../.."
 secs="${1:-300}"
 out="${2:-target/profile}"
 shift 2 || shift $#
-make -s setup
-cargo build --release -q -p gaitd -p gaitd-sim -p gaitd-weights -p gaitd-profile
-weights=target/weights-random
-if [ ! -f "$weights/manifest.toml" ]; then
-    target/release/gaitd-weights random --out "$weights"
-fi
-rt_daemon=() rt_sim=()
-if chrt -f 80 true 2>/dev/null; then
-    rt_daemon=(chrt -f 80) rt_sim=(chrt -f 70)
-else
-    echo "realtime_run: SCHED_FIFO not permitted here; running at normal priority" >&2
-fi
+extra_packages=(gaitd-profile)
+source tools/bench/realtime_setup.sh
 prefix="gaitd-profile-$$"
 logs="$out/logs"
 mkdir -p "$logs"

@@ -49,11 +49,6 @@ impl Heartbeat {
     pub fn get(&self, slot: usize) -> u64 {
         self.slots.get(slot).map_or(0, |s| s.load(Ordering::Relaxed))
     }
-
-    /// All slots at once, for a status line.
-    pub fn snapshot(&self) -> [u64; STATUS_SLOTS] {
-        std::array::from_fn(|i| self.get(i))
-    }
 }
 
 #[cfg(test)]
@@ -70,6 +65,5 @@ mod tests {
         hb.set(3, 42);
         hb.set(STATUS_SLOTS, 1); // out of range: ignored, no panic
         assert_eq!((hb.passes(), hb.is_ready(), hb.get(3)), (2, true, 42));
-        assert_eq!(hb.snapshot()[3], 42);
     }
 }

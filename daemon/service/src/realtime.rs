@@ -264,18 +264,18 @@ pub fn demote_current_thread() {
     unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
 }
 
-/// The calling thread's policy and priority (for status lines and tests).
-pub fn current_policy() -> (i32, i32) {
-    // SAFETY: pid 0 is the calling thread; param is written by the call.
-    let policy = unsafe { libc::sched_getscheduler(0) };
-    let mut param = libc::sched_param { sched_priority: 0 };
-    unsafe { libc::sched_getparam(0, &mut param) };
-    (policy, param.sched_priority)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The calling thread's policy and priority.
+    pub fn current_policy() -> (i32, i32) {
+        // SAFETY: pid 0 is the calling thread; param is written by the call.
+        let policy = unsafe { libc::sched_getscheduler(0) };
+        let mut param = libc::sched_param { sched_priority: 0 };
+        unsafe { libc::sched_getparam(0, &mut param) };
+        (policy, param.sched_priority)
+    }
 
     #[test]
     fn config_parses_and_validates() {

@@ -48,11 +48,6 @@ impl SupervisorOptions {
             stall_after: watchdog.map_or(Duration::from_millis(500), |w| w / 2),
         }
     }
-
-    /// Whether a service manager is listening (`$NOTIFY_SOCKET` is set).
-    pub fn notify_socket_set() -> bool {
-        std::env::var_os("NOTIFY_SOCKET").is_some()
-    }
 }
 
 /// What the status callback is told about the loop.
@@ -133,47 +128,42 @@ impl Supervisor {
                 let mut next_ping = start;
                 let mut next_status = start;
                 let mut ready_sent = false;
+                let mut stopping_sent = false;
                 let mut was_stalled = false;
                 let step = Duration::from_millis(10);
                 loop {
                     let now = Instant::now();
                     let live = watch.observe(heartbeat.passes(), now);
-                    let stopping = shutdown.load(Ordering::Relaxed) || stop_thread.load(Ordering::Relaxed);
-                    if stopping {
+                    let stopped = stop_thread.load(Ordering::Relaxed);
+                    if !stopping_sent && (stopped || shutdown.load(Ordering::Relaxed)) {
                         let line = status(&heartbeat, live);
                         send(&[NotifyState::Stopping, NotifyState::Status(&line)]);
+                        stopping_sent = true;
+                    }
+                    if stopped {
                         break;
                     }
-                    if !ready_sent && heartbeat.is_ready() {
-                        let line = status(&heartbeat, live);
-                        send(&[NotifyState::Ready, NotifyState::Status(&line)]);
-                        ready_sent = true;
-                        next_status = now + options.status_interval;
-                    }
-                    if now >= next_status || live.stalled != was_stalled {
-                        let line = status(&heartbeat, live);
-                        send(&[NotifyState::Status(&line)]);
-                        next_status = now + options.status_interval;
-                        if live.stalled && !was_stalled {
-                            tracing::error!(
-                                "control loop stalled for {:?}: watchdog pings stopped",
-                                live.silent_for
-                            );
+                    if !stopping_sent {
+                        if !ready_sent && heartbeat.is_ready() {
+                            let line = status(&heartbeat, live);
+                            send(&[NotifyState::Ready, NotifyState::Status(&line)]);
+                            ready_sent = true;
+                            next_status = now + options.status_interval;
                         }
-                        was_stalled = live.stalled;
-                    }
-                    if let Some(every) = ping_every {
-                        if now >= next_ping && !live.stalled {
-                            send(&[NotifyState::Watchdog]);
-                            next_ping = now + every;
+                        if now >= next_status || live.stalled != was_stalled {
+                            let line = status(&heartbeat, live);
+                            send(&[NotifyState::Status(&line)]);
+                            next_status = now + options.status_interval;
+                            if live.stalled && !was_stalled {
+                                tracing::error!(
+                                    "control loop stalled for {:?}: watchdog pings stopped",
+                                    live.silent_for
+                                );
+                            }
+                            was_stalled = live.stalled;
                         }
                     }
-                    std::thread::sleep(step);
-                }
-                // Keep the watchdog fed through the shutdown damping, while the loop lives.
-                while !stop_thread.load(Ordering::Relaxed) {
-                    let now = Instant::now();
-                    let live = watch.observe(heartbeat.passes(), now);
+                    // Pings go on through the shutdown damping, while the loop lives.
                     if let Some(every) = ping_every {
                         if now >= next_ping && !live.stalled {
                             send(&[NotifyState::Watchdog]);
