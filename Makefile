@@ -44,9 +44,11 @@ bench: setup
 	$(CARGO) build --release -p gaitd-bench
 	target/release/gaitd-bench --out tools/bench/results/bench.md
 
-# Five minutes of the realtime profile in shadow mode against the simulator, at 330 Hz.
+# The planner's real-time acceptance run: five minutes of the calibrated realtime profile in
+# shadow mode against the simulator at 330 Hz, profiled (the same run as `make profile`):
+# report in target/shadow-run, misses split by the stall probe.
 shadow-run: setup
-	tools/bench/shadow_run.sh 300
+	tools/profile/realtime_run.sh 300 target/shadow-run
 
 # Every cargo-fuzz target for FUZZ_SECONDS each (nightly and `cargo install cargo-fuzz`; see
 # tools/fuzz/README.md). New inputs go to tools/fuzz/target/corpus; the committed seeds stay.
@@ -70,8 +72,9 @@ profile: setup
 # The hardware-in-the-loop readiness suite against the real processes (release build): report in
 # target/readiness (readiness.md, readiness.json); exits non-zero if a check fails. Where
 # SCHED_FIFO is permitted the processes run as the units run them: daemon FIFO 80 on CPU 1,
-# simulator FIFO 79 on CPU 0.
+# simulator FIFO 79 on CPU 0. Deadlines lost while the stall probe saw the machine itself stall
+# are excused, and reported as such; the controller's own misses all count.
 readiness: setup
 	$(CARGO) build --release -p gaitd -p gaitd-sim -p gaitd-weights -p gaitd-readiness
-	target/release/gaitd-readiness --out target/readiness \
+	target/release/gaitd-readiness --out target/readiness --excuse-stalls \
 	    $$(chrt -f 80 true 2>/dev/null && echo --rt-priority 80 --daemon-cpu 1 --sim-cpu 0)

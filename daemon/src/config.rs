@@ -340,6 +340,17 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("planner.samples"), "{e}");
+        let e = Config::from_toml("[planner]\ncalibrate = true\nsamples = 64")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("planner.samples") && e.contains("planner.calibrate"),
+            "{e}"
+        );
+        let e = Config::from_toml("[planner]\ncalibration_share = 2.0")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("planner.calibration_share"), "{e}");
         let e = Config::from_toml("[planner]\nprofile = \"fast\"")
             .unwrap_err()
             .to_string();

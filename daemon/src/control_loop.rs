@@ -14,7 +14,8 @@ use gaitd_schema::{operator_mode, LowCmd, LowState, Message, OperatorCmd, SeqTra
 
 use crate::config::{Clocking, Config, Mode};
 use crate::controller::{damping, enforce_limits, limit_torque, StandController, TickInput};
-use crate::learned::Learned;
+use crate::learned::{Learned, LearnedError};
+use crate::observers::TelemetrySink;
 use crate::stats::LoopStats;
 use crate::timer::{monotonic_ns, Schedule, TickTimes};
 use gaitd_planner::Fallback;
@@ -30,6 +31,10 @@ pub struct RunLimits {
 /// the up to 4 publishers has a queue of 1, so 16 leaves room for them refilling while read).
 const MAX_READS_PER_TICK: usize = 16;
 
+/// Plans run at start-up for a fixed budget under the real-time clock, to measure what the
+/// pieces of a plan cost before the first deadline check relies on it.
+const WARM_UP_PLANS: usize = 30;
+
 /// What each [`Heartbeat`] status slot holds (the supervisor's STATUS line reads them).
 pub mod status_slot {
     pub const TICKS: usize = 0;
@@ -41,12 +46,12 @@ pub mod status_slot {
     pub const LOOP_ALLOCATIONS: usize = 6;
 }
 
-/// The ports, created once.
+/// The robot-facing ports, created once. Observer-facing ones belong to the telemetry
+/// thread ([`TelemetrySink`]).
 struct Ports {
     state_sub: Subscriber<LowState>,
     operator_sub: Subscriber<OperatorCmd>,
     cmd_pub: Publisher<LowCmd>,
-    telemetry_pub: Publisher<Telemetry>,
     cmd_ready: Notifier,
     state_ready: Listener,
 }
@@ -93,6 +98,7 @@ pub struct ControlLoop {
     /// A learned controller is driving the robot.
     walking: bool,
     ws: Workspace,
+    telemetry: TelemetrySink,
     /// Allocation counts when counting started (one second after the first state); None
     /// before.
     alloc_base: Option<(u64, u64)>,
@@ -110,10 +116,10 @@ impl ControlLoop {
             state_sub: ipc.subscriber()?,
             operator_sub: ipc.subscriber()?,
             cmd_pub: ipc.publisher(session)?,
-            telemetry_pub: ipc.publisher(session)?,
             cmd_ready: ipc.notifier(Wake::Cmd)?,
             state_ready: ipc.listener(Wake::State)?,
         };
+        let telemetry = TelemetrySink::start(ipc.prefix(), session)?;
         let mut operator = OperatorCmd::empty(0);
         operator.mode = operator_mode::STAND;
         let now = monotonic_ns();
@@ -136,21 +142,46 @@ impl ControlLoop {
             learned,
             walking: false,
             ws,
+            telemetry,
             alloc_base: None,
             ticks_with_state: 0,
             heartbeat: Arc::new(Heartbeat::new()),
         };
         // The first publish on a thread sets up its sample-handle pool (gaitd-ipc): do it
-        // here, with a damping command (what the first tick sends anyway) and an empty
-        // telemetry sample.
+        // here, with a damping command (what the first tick sends anyway).
         damping(&mut this.ws.cmd, this.cfg.damping_kd);
         this.ports.cmd_pub.publish(&mut this.ws.cmd)?;
-        this.ports.telemetry_pub.publish(&mut this.ws.telemetry)?;
         Ok(this)
+    }
+
+    /// Sizes the planner's budget (calibration) or warms it up before the first tick; call it
+    /// on the control thread after its real-time set-up. Returns the planner's description,
+    /// or None without a planner.
+    pub fn prepare_planner(&mut self) -> Result<Option<String>, LearnedError> {
+        let Some(l) = self.learned.as_mut() else {
+            return Ok(None);
+        };
+        if !l.plans() {
+            return Ok(None);
+        }
+        let realtime = self.cfg.clocking == Clocking::Realtime;
+        if self.cfg.planner.calibrates(realtime) {
+            l.calibrate(self.cfg.period_ns(), self.cfg.planner.calibration_share())?;
+        } else if realtime {
+            l.warm_up(WARM_UP_PLANS);
+        }
+        self.ws.telemetry.plan_budget = l.budget_array();
+        let d = l.describe();
+        self.ws.stats.planner = d.clone();
+        Ok(Some(d))
     }
 
     pub fn stats(&self) -> &LoopStats {
         &self.ws.stats
+    }
+
+    pub fn learned(&self) -> Option<&Learned> {
+        self.learned.as_ref()
     }
 
     /// The loop's heartbeat: it beats every pass and turns ready with the first valid state.
@@ -168,6 +199,8 @@ impl ControlLoop {
         let result = self.run_loop(shutdown, limits, start, end_ns);
         crate::alloc_count::arm(false);
         self.update_alloc_stats();
+        let sink = self.telemetry.stop();
+        self.ws.stats.telemetry_dropped = self.telemetry.dropped() as u64 + sink.publish_errors;
         result
     }
 
@@ -337,6 +370,7 @@ impl ControlLoop {
         }
         .fill(t);
         t.plan_ns = 0;
+        t.plan_slack_ns = 0;
         t.plan_iterations = 0;
         t.plan_fallback = 0;
         if let Some(l) = &self.learned {
@@ -346,6 +380,7 @@ impl ControlLoop {
             if let Some(r) = &plan {
                 let plan_ns = r.timings.total_ns;
                 t.plan_ns = plan_ns as i64;
+                t.plan_slack_ns = r.slack_ns;
                 t.plan_iterations = r.iterations;
                 t.plan_fallback = r.fallback.code();
                 t.plan_best_return = if r.best_return.is_finite() {
@@ -376,8 +411,8 @@ impl ControlLoop {
         } else {
             self.controller.state_code()
         };
-        // Telemetry is best effort: a full or missing profiler never stops the loop.
-        let _ = self.ports.telemetry_pub.publish(t);
+        // To the telemetry thread: a full queue is counted, never waited for.
+        self.telemetry.push(t);
 
         let st = &mut ws.stats;
         if deadline_ns > 0 {

@@ -6,6 +6,7 @@
 //! (Algorithm 1, gait chosen by the plan) → action in the weights' action space →
 //! `q_des = q_nominal + scale·a` under the weights' Kp and Kd.
 
+use gaitd_planner::calibrate::{calibrate, Calibration, CalibrationSpec, Pacing};
 use gaitd_planner::{Model, PlanInput, PlanOutput, PlannerConfig, Workspace};
 use gaitd_schema::{motor_mode, LowCmd, LowState, OperatorCmd, NUM_JOINTS};
 use gaitd_weights::obs::{self, ObsInputs, ACTION_DIM, GAIT_DIM, OBS_DIM};
@@ -25,9 +26,19 @@ pub enum LearnedError {
     Rate { weights_dt: f64, tick_dt: f64 },
 }
 
+/// How the planner's budget was set.
+#[derive(Debug, Clone)]
+pub enum BudgetSource {
+    /// The profile's or the config's fixed budget.
+    Fixed,
+    /// Measured at start-up on this machine.
+    Calibrated(Box<Calibration>),
+}
+
 pub struct Learned {
     model: Model,
     ws: Workspace,
+    budget: BudgetSource,
     mode: Mode,
     /// The weights' action space (gains, scale, clip, nominal pose).
     control: Control,
@@ -68,6 +79,7 @@ impl Learned {
         Ok(Learned {
             model,
             ws,
+            budget: BudgetSource::Fixed,
             mode: cfg.mode,
             control: c.clone(),
             q_nominal,
@@ -86,6 +98,107 @@ impl Learned {
 
     pub fn model(&self) -> &Model {
         &self.model
+    }
+
+    pub fn budget_source(&self) -> &BudgetSource {
+        &self.budget
+    }
+
+    /// Whether this mode plans (and so has a budget to size).
+    pub fn plans(&self) -> bool {
+        matches!(self.mode, Mode::Mppi | Mode::Shadow)
+    }
+
+    /// The planner's budget in telemetry's order (`gaitd_schema::plan_budget`), zeros when
+    /// this mode does not plan.
+    pub fn budget_array(&self) -> [u32; 5] {
+        if !self.plans() {
+            return [0; 5];
+        }
+        let c = self.model.config();
+        [c.horizon, c.iterations, c.samples, c.policy_samples, c.elites].map(|v| v as u32)
+    }
+
+    /// "realtime (H 4 N 2 M 32 Mπ 8 elites 8, kernel avx2; calibrated …)" for the log, the
+    /// STATUS line and the summary.
+    pub fn describe(&self) -> String {
+        let c = self.model.config();
+        let how = match &self.budget {
+            BudgetSource::Fixed => "fixed budget".to_string(),
+            BudgetSource::Calibrated(cal) => cal.summary(),
+        };
+        format!(
+            "{} (H {} {}, kernel {}; {how})",
+            c.profile,
+            c.horizon,
+            c.budget(),
+            self.model.kernel().name()
+        )
+    }
+
+    /// The observation of the robot standing still in its nominal pose with a trot and a
+    /// 0.5 m/s command: what calibration and warm-up plan from.
+    fn standing_observation(&self) -> [f32; OBS_DIM] {
+        let mut o = [0.0; OBS_DIM];
+        let mut q = [0.0; NUM_JOINTS];
+        q.copy_from_slice(&self.q_nominal);
+        obs::build(
+            &mut o,
+            &ObsInputs {
+                q: &q,
+                dq: &[0.0; NUM_JOINTS],
+                imu_quat: [1.0, 0.0, 0.0, 0.0],
+                gyro: [0.0; 3],
+                command: [0.5, 0.0, 0.0],
+                gait: self.default_gait,
+                gait_freq_hz: self.freq_hz,
+                gait_duty: self.duty,
+                clock_phase: 0.0,
+                q_nominal: &self.q_nominal,
+                action: &[0.0; ACTION_DIM],
+                last_action: &[0.0; ACTION_DIM],
+            },
+        );
+        o
+    }
+
+    /// Times the budget ladder on the calling thread (see `gaitd_planner::calibrate`) with
+    /// p99.9 within `share` of `period_ns`, and plans with the chosen budget from now on, its
+    /// deadline checks seeded with the costs it measured. Start-up only.
+    pub fn calibrate(&mut self, period_ns: u64, share: f32) -> Result<(), LearnedError> {
+        let o = self.standing_observation();
+        let spec = CalibrationSpec::for_period(period_ns, share);
+        let cal = calibrate(&self.model, &o, &spec, Pacing::real())?;
+        self.model = self.model.with_budget(cal.budget())?;
+        self.ws = self.model.workspace();
+        self.ws.seed_costs(cal.costs);
+        self.budget = BudgetSource::Calibrated(Box::new(cal));
+        Ok(())
+    }
+
+    /// For a fixed budget under the real-time clock: a few plans at start-up fault in every
+    /// page and measure the pieces' costs, so the deadline checks of the first ticks do not
+    /// start from a cold plan. The workspace is then fresh (same seed, empty history) with
+    /// those costs.
+    pub fn warm_up(&mut self, plans: usize) {
+        let o = self.standing_observation();
+        let mut gait = self.default_gait;
+        for i in 0..plans {
+            self.model.push_observation(&mut self.ws, &o);
+            let out = self.model.plan(
+                &mut self.ws,
+                &PlanInput {
+                    obs: &o,
+                    clock_phase: (i as f32 * 0.013).fract(),
+                    gait_prev: gait,
+                    deadline_ns: 0,
+                },
+            );
+            gait = out.gait;
+        }
+        let costs = self.ws.costs();
+        self.ws = self.model.workspace();
+        self.ws.seed_costs(costs);
     }
 
     pub fn gait(&self) -> [f32; GAIT_DIM] {

@@ -7,5 +7,6 @@ pub mod control_loop;
 pub mod controller;
 pub mod kinematics;
 pub mod learned;
+pub mod observers;
 pub mod stats;
 pub mod timer;

@@ -65,7 +65,16 @@ struct Cli {
     /// Override the config's planner profile (paper or realtime).
     #[arg(long)]
     profile: Option<String>,
+    /// Time the planner's budget ladder with these weights on this machine (after the
+    /// config's real-time set-up: priority, CPU), print every rung and the chosen budget, and
+    /// exit. Opens no service.
+    #[arg(long)]
+    calibrate: bool,
 }
+
+/// Forces the planner's kernel (auto, scalar, glam, avx2, avx512) where the config does not
+/// name one: `GAITD_PLANNER_KERNEL=glam` stands in for a slower robot computer.
+const KERNEL_ENV: &str = "GAITD_PLANNER_KERNEL";
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
@@ -103,6 +112,15 @@ fn main() -> ExitCode {
     if let Some(p) = &cli.profile {
         cfg.planner.profile = Some(p.clone());
     }
+    if cfg.planner.kernel.is_none() {
+        if let Ok(k) = std::env::var(KERNEL_ENV) {
+            cfg.planner.kernel = Some(k);
+        }
+    }
+    if cli.calibrate && !matches!(cfg.mode, Mode::Mppi | Mode::Shadow) {
+        // The ladder is the same whatever drives the robot: time it as mppi would plan.
+        cfg.mode = Mode::Mppi;
+    }
     if let Err(e) = cfg.validate() {
         tracing::error!("{e}");
         return ExitCode::from(2);
@@ -122,6 +140,9 @@ fn main() -> ExitCode {
         }
         _ => None,
     };
+    if cli.calibrate {
+        return calibrate_and_print(&cfg, learned);
+    }
     if let Some(d) = cli.duration {
         if !(d.is_finite() && d > 0.0) {
             tracing::error!("--duration must be a positive number of seconds, got {d}");
@@ -157,18 +178,6 @@ fn main() -> ExitCode {
             return ExitCode::from(3);
         }
     };
-    let planner = learned.as_ref().map(|l| {
-        let c = l.model().config();
-        format!(
-            "{} (H {} N {} M {} Mπ {}, kernel {})",
-            c.profile,
-            c.horizon,
-            c.iterations,
-            c.samples,
-            c.policy_samples,
-            l.model().kernel().name()
-        )
-    });
     let mut control = match ControlLoop::new(cfg.clone(), &ipc, learned) {
         Ok(c) => c,
         Err(e) => {
@@ -187,6 +196,25 @@ fn main() -> ExitCode {
             failed.join(", ")
         );
         return ExitCode::from(5);
+    }
+    // On the control thread, at its priority and on its CPU, before the first tick (and so
+    // before READY; systemd's watchdog starts with READY).
+    let planner = match control.prepare_planner() {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::error!("planner: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if let Some(gaitd::learned::BudgetSource::Calibrated(c)) = control.learned().map(|l| l.budget_source()) {
+        if c.verified {
+            tracing::info!("planner budget: {}", c.summary());
+        } else {
+            tracing::warn!(
+                "planner budget: {}; the deadline checks will fall back on the slow ticks (a smaller ladder, a faster kernel or fewer other processes on this CPU would help)",
+                c.summary()
+            );
+        }
     }
     let mode = format!("{:?}", cfg.mode).to_lowercase();
     let mut status = StatusLine::new(mode, planner.clone(), cfg.rate_hz, rt.summary());
@@ -226,6 +254,37 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+/// `gaitd --calibrate`: the real-time set-up of the config, the calibration, the ladder.
+fn calibrate_and_print(cfg: &Config, learned: Option<Learned>) -> ExitCode {
+    // The config check made --calibrate's planning mode require weights.
+    let Some(mut l) = learned else {
+        tracing::error!("--calibrate needs a weights directory (--weights DIR)");
+        return ExitCode::from(2);
+    };
+    let rt = gaitd_service::realtime::apply(&cfg.realtime);
+    rt.log();
+    if cfg.realtime.required && !rt.all_ok() {
+        tracing::error!("real-time set-up is required ([realtime] required = true) but failed");
+        return ExitCode::from(5);
+    }
+    if let Err(e) = l.calibrate(cfg.period_ns(), cfg.planner.calibration_share()) {
+        tracing::error!("calibration: {e}");
+        return ExitCode::from(2);
+    }
+    if let gaitd::learned::BudgetSource::Calibrated(c) = l.budget_source() {
+        println!(
+            "{} at {} Hz ({:.0} % of the {:.3} ms period); real time: {}",
+            l.describe(),
+            cfg.rate_hz,
+            cfg.planner.calibration_share() * 100.0,
+            cfg.period_ns() as f64 * 1e-6,
+            rt.summary()
+        );
+        print!("{}", c.table());
+    }
+    ExitCode::SUCCESS
 }
 
 /// The STATUS line systemd shows (`systemctl status gaitd`), made by the supervisor thread.

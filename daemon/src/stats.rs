@@ -28,6 +28,10 @@ pub struct LoopStats {
     pub loop_frees: u64,
     /// Ticks run while allocations were counted.
     pub counted_ticks: u64,
+    /// Telemetry the loop could not hand over (queue full) or its thread could not publish.
+    pub telemetry_dropped: u64,
+    /// The planner and its budget (empty without one).
+    pub planner: String,
 }
 
 fn histogram() -> Histogram<u64> {
@@ -53,6 +57,8 @@ impl LoopStats {
             loop_allocations: 0,
             loop_frees: 0,
             counted_ticks: 0,
+            telemetry_dropped: 0,
+            planner: String::new(),
         }
     }
 
@@ -107,9 +113,13 @@ impl LoopStats {
                 h.len()
             );
         }
+        if !self.planner.is_empty() {
+            let _ = writeln!(s, "  planner {}", self.planner);
+        }
         if !self.plan.is_empty() {
             let _ = writeln!(s, "  plan fallbacks {}", self.plan_fallbacks);
         }
+        let _ = writeln!(s, "  telemetry dropped {}", self.telemetry_dropped);
         let _ = writeln!(
             s,
             "  allocations in loop {}  frees in loop {}  counted over {} ticks",

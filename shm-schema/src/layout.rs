@@ -139,7 +139,7 @@ mod tests {
         assert_eq!(core::mem::size_of::<LowCmd>(), 304);
         assert_eq!(core::mem::size_of::<OperatorCmd>(), 80);
         assert_eq!(core::mem::size_of::<SimTruth>(), 200);
-        assert_eq!(core::mem::size_of::<Telemetry>(), 240);
+        assert_eq!(core::mem::size_of::<Telemetry>(), 272);
     }
 
     #[test]
@@ -150,7 +150,7 @@ mod tests {
         );
     }
 
-    const PINNED_LAYOUT_HASH: u64 = 0x281d_9110_a29f_4d54;
+    const PINNED_LAYOUT_HASH: u64 = 0xffe6_869a_3c18_ade6;
 
     #[test]
     fn hash_sees_renames_reorders_and_retypes() {

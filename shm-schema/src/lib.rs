@@ -21,4 +21,4 @@ pub use messages::*;
 pub use validate::{Reject, RejectCounts, RejectReason, SeqTracker, Validate};
 
 /// Bumped whenever a message changes meaning or layout.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;

@@ -214,7 +214,25 @@ message! {
         /// The planner's action this tick (the weights' action space), also in shadow mode
         /// where the stand controller's command is the one sent.
         pub plan_action: [f32; NUM_JOINTS],
+        /// The plan's deadline minus its end, ns (negative: it overran); 0 without a plan
+        /// or a deadline.
+        pub plan_slack_ns: i64,
+        /// The planner's budget in force, calibrated at start-up or fixed by the config:
+        /// [`plan_budget`] indexes (all 0 without a planner).
+        pub plan_budget: [u32; 5],
+        /// Telemetry messages the loop could not hand to its publisher thread (queue full)
+        /// since start.
+        pub telemetry_dropped: u32,
     }
+}
+
+/// Indexes into [`Telemetry::plan_budget`].
+pub mod plan_budget {
+    pub const HORIZON: usize = 0;
+    pub const ITERATIONS: usize = 1;
+    pub const SAMPLES: usize = 2;
+    pub const POLICY_SAMPLES: usize = 3;
+    pub const ELITES: usize = 4;
 }
 
 pub(crate) const ALL_LAYOUTS: [MessageLayout; 6] = [
@@ -348,6 +366,9 @@ mod zeroed {
             plan_fallback: 0,
             loop_allocations: 0,
             plan_action: [0.0; NUM_JOINTS],
+            plan_slack_ns: 0,
+            plan_budget: [0; 5],
+            telemetry_dropped: 0,
         }
     }
 }

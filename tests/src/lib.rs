@@ -177,6 +177,20 @@ pub struct Output {
 }
 
 impl Output {
+    /// The number after `key` in a daemon's summary (e.g. "allocations in loop").
+    pub fn summary_value(&self, key: &str) -> f64 {
+        let line = self
+            .stdout
+            .lines()
+            .find(|l| l.contains(key))
+            .unwrap_or_else(|| panic!("no '{key}' in the summary:\n{}", self.stdout));
+        let rest = &line[line.find(key).unwrap() + key.len()..];
+        rest.split_whitespace()
+            .next()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("bad '{key}' line: {line}"))
+    }
+
     /// Panics with everything the process printed unless it exited 0.
     pub fn assert_success(&self) -> &Self {
         assert!(

@@ -17,20 +17,6 @@ fn weights_in(dir: &Scratch) -> String {
     w.display().to_string()
 }
 
-/// The value after `key` in the daemon's summary (e.g. "allocations in loop").
-fn summary_value(out: &Output, key: &str) -> f64 {
-    let line = out
-        .stdout
-        .lines()
-        .find(|l| l.contains(key))
-        .unwrap_or_else(|| panic!("no '{key}' in the summary:\n{}", out.stdout));
-    let rest = &line[line.find(key).unwrap() + key.len()..];
-    rest.split_whitespace()
-        .next()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("bad '{key}' line: {line}"))
-}
-
 /// Runs the simulator and the daemon in lockstep; the daemon stops after `ticks`.
 fn lockstep(
     test: &str,
@@ -75,7 +61,7 @@ fn the_shadow_loop_plans_10000_ticks_against_the_simulator_without_allocating() 
         10_000,
     );
     d.assert_success();
-    assert_eq!(summary_value(&d, "ticks"), 10_000.0, "{}", d.stdout);
+    assert_eq!(d.summary_value("ticks"), 10_000.0, "{}", d.stdout);
     // Every tick planned (the plan histogram counts them) and no tick fell back.
     let plan_line = d
         .stdout
@@ -83,9 +69,9 @@ fn the_shadow_loop_plans_10000_ticks_against_the_simulator_without_allocating() 
         .find(|l| l.trim_start().starts_with("plan "))
         .unwrap();
     assert!(plan_line.trim_end().ends_with("10000"), "{plan_line}");
-    assert_eq!(summary_value(&d, "plan fallbacks"), 0.0);
-    assert_eq!(summary_value(&d, "allocations in loop"), 0.0, "{}", d.stdout);
-    assert_eq!(summary_value(&d, "frees in loop"), 0.0, "{}", d.stdout);
+    assert_eq!(d.summary_value("plan fallbacks"), 0.0);
+    assert_eq!(d.summary_value("allocations in loop"), 0.0, "{}", d.stdout);
+    assert_eq!(d.summary_value("frees in loop"), 0.0, "{}", d.stdout);
 }
 
 #[test]
@@ -115,9 +101,116 @@ fn mppi_mode_drives_the_robot_on_walk_and_stays_allocation_free() {
         "the planner ran only {planned} ticks:\n{}",
         d.stdout
     );
-    assert_eq!(summary_value(&d, "allocations in loop"), 0.0, "{}", d.stdout);
-    assert!(summary_value(&d, "counted over") >= 1_900.0, "{}", d.stdout);
+    assert_eq!(d.summary_value("allocations in loop"), 0.0, "{}", d.stdout);
+    assert!(d.summary_value("counted over") >= 1_900.0, "{}", d.stdout);
     assert!(sim.stdout.contains("rejected: none"), "{}", sim.stdout);
+    // Lockstep keeps the realtime profile's fixed budget: the same on every machine.
+    assert!(
+        d.stdout
+            .contains("planner realtime (H 4 N 2 M 32 Mπ 8 elites 8, kernel")
+            && d.stdout.contains("fixed budget"),
+        "{}",
+        d.stdout
+    );
+}
+
+#[test]
+fn calibrate_prints_the_whole_ladder_and_the_chosen_budget() {
+    let dir = Scratch::new("calibrate");
+    let w = weights_in(&dir);
+    let o = Proc::spawn("gaitd", &["--calibrate", "--weights", &w]).wait(Duration::from_secs(60));
+    o.assert_success();
+    assert!(o.stdout.contains("planner calibration: kernel"), "{}", o.stdout);
+    // The header, then one line per rung of the ladder.
+    let rungs: Vec<&str> = o
+        .stdout
+        .lines()
+        .skip_while(|l| !l.trim_start().starts_with("rung"))
+        .skip(1)
+        .take_while(|l| !l.starts_with("chosen"))
+        .collect();
+    assert_eq!(
+        rungs.len(),
+        gaitd_planner::calibrate::LADDER.len(),
+        "{}",
+        o.stdout
+    );
+    assert_eq!(
+        rungs.iter().filter(|l| l.ends_with("← chosen")).count(),
+        1,
+        "{}",
+        o.stdout
+    );
+    assert!(o.stdout.contains("chosen: calibrated H 4 N "), "{}", o.stdout);
+
+    let o = Proc::spawn("gaitd", &["--calibrate"]).wait(Duration::from_secs(30));
+    assert_eq!(o.status.and_then(|s| s.code()), Some(2), "{o:?}");
+    assert!(o.stderr.contains("need a weights directory"), "{}", o.stderr);
+}
+
+#[test]
+fn a_realtime_daemon_calibrates_its_budget_and_reports_it_in_telemetry() {
+    use gaitd_schema::{Telemetry, Validate};
+    let _serial = gaitd_e2e::exclusive();
+    let dir = Scratch::new("calibrated");
+    let w = weights_in(&dir);
+    let prefix = unique_prefix("calibrated");
+    let ipc = gaitd_ipc::Ipc::new(&prefix, "e2e-observer").unwrap();
+    let sub = ipc.subscriber::<Telemetry>().unwrap();
+    let daemon = Proc::spawn(
+        "gaitd",
+        &[
+            "--prefix",
+            &prefix,
+            "--mode",
+            "shadow",
+            "--weights",
+            &w,
+            "--duration",
+            "5",
+        ],
+    );
+    let sim = Proc::spawn(
+        "gaitd-sim",
+        &[
+            "--prefix",
+            &prefix,
+            "--scenario",
+            &scenario("stand.toml"),
+            "--duration",
+            "12",
+        ],
+    );
+    let mut last = None;
+    let end = std::time::Instant::now() + Duration::from_secs(30);
+    while std::time::Instant::now() < end {
+        match sub.try_recv().unwrap() {
+            Some(t) if t.validate().is_ok() && t.plan_iterations > 0 => last = Some(t),
+            Some(_) => {}
+            None if last.is_some_and(|t: Telemetry| t.tick > 600) => break,
+            None => std::thread::sleep(Duration::from_millis(2)),
+        }
+    }
+    let d = daemon.wait(Duration::from_secs(30));
+    drop(sim);
+    d.assert_success();
+    let t = last.unwrap_or_else(|| panic!("no planned tick in telemetry:\n{}", d.stderr));
+    // The summary names the calibrated budget; telemetry carries the same numbers.
+    let line = d
+        .stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("planner realtime (H 4 N "))
+        .unwrap_or_else(|| panic!("no planner line:\n{}", d.stdout));
+    assert!(line.contains("calibrated"), "{line}");
+    let [h, n, m, p, e] = t.plan_budget;
+    let want = format!("(H {h} N {n} M {m} Mπ {p} elites {e},");
+    assert!(line.contains(&want), "{line} vs telemetry {:?}", t.plan_budget);
+    assert_eq!(h, 4);
+    assert!(
+        d.stderr.contains("planner budget: calibrated H 4"),
+        "{}",
+        d.stderr
+    );
 }
 
 #[test]
@@ -141,7 +234,7 @@ fn the_paper_profile_plans_in_lockstep() {
         .find(|l| l.trim_start().starts_with("plan "))
         .unwrap();
     assert!(plan_line.trim_end().ends_with(" 60"), "{plan_line}");
-    assert_eq!(summary_value(&d, "plan fallbacks"), 0.0, "{}", d.stdout);
+    assert_eq!(d.summary_value("plan fallbacks"), 0.0, "{}", d.stdout);
 }
 
 /// Rewrites one tensor of a weights directory through `edit`, keeping the manifest's size.

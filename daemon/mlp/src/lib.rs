@@ -67,6 +67,16 @@ impl Kernel {
             .unwrap_or(Kernel::Glam)
     }
 
+    /// Rows of one register tile: batches cut into multiples of it keep every tile full.
+    pub const fn row_tile(self) -> usize {
+        match self {
+            Kernel::Scalar => 1,
+            Kernel::Glam => kernels::glam::MR,
+            Kernel::Avx2 => kernels::AVX2_MR,
+            Kernel::Avx512 => kernels::AVX512_MR,
+        }
+    }
+
     /// Output columns per packed panel.
     const fn panel_width(self) -> usize {
         match self {

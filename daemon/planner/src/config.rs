@@ -5,6 +5,31 @@ use serde::Deserialize;
 /// Longest horizon the fixed-size per-step buffers hold.
 pub const MAX_HORIZON: usize = 16;
 
+/// The share of the control period a calibrated plan's p99.9 may take (2.0 of 3.03 ms at
+/// 330 Hz): the rest of the tick is wake-up latency, the observation, the command and the
+/// deadline margin.
+pub const DEFAULT_CALIBRATION_SHARE: f32 = 0.66;
+
+/// The part of a config the calibration chooses: how much sampling a plan does. The horizon
+/// stays the profile's (it changes what the plan optimises, not only how well).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Budget {
+    pub samples: usize,
+    pub iterations: usize,
+    pub policy_samples: usize,
+    pub elites: usize,
+}
+
+impl std::fmt::Display for Budget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "N {} M {} Mπ {} elites {}",
+            self.iterations, self.samples, self.policy_samples, self.elites
+        )
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Momentum {
@@ -60,6 +85,9 @@ pub struct PlannerConfig {
     pub seed: u64,
     /// "auto" or a kernel name (scalar, glam, avx2, avx512).
     pub kernel: String,
+    /// Rows of a rollout step run between two deadline checks; 0 picks a multiple of the
+    /// kernel's row tile near 48. A value ≥ `samples` checks once per step.
+    pub chunk_rows: usize,
 }
 
 /// The `[planner]` table: a profile name plus optional overrides.
@@ -86,6 +114,43 @@ pub struct PlannerSection {
     pub init_mean: Option<InitMean>,
     pub seed: Option<u64>,
     pub kernel: Option<String>,
+    pub chunk_rows: Option<usize>,
+    /// Size the budget (samples, iterations, policy copies) by timing plans at start-up.
+    /// Unset: yes for the realtime profile under the real-time clock when no budget field
+    /// is given.
+    pub calibrate: Option<bool>,
+    /// The share of the control period a calibrated plan's p99.9 may take.
+    pub calibration_share: Option<f32>,
+}
+
+impl PlannerSection {
+    /// The first budget field this section sets by hand, and its value.
+    pub fn fixed_budget_field(&self) -> Option<(&'static str, usize)> {
+        [
+            ("samples", self.samples),
+            ("iterations", self.iterations),
+            ("policy_samples", self.policy_samples),
+            ("elites", self.elites),
+        ]
+        .into_iter()
+        .find_map(|(f, v)| v.map(|v| (f, v)))
+    }
+
+    /// Whether the budget is calibrated at start-up: `calibrate` if given, else for the
+    /// realtime profile when the loop runs on the real-time clock (`realtime_clock`) and no
+    /// budget field is set. Lockstep runs keep the profile's fixed budget, so they stay
+    /// reproducible on every machine.
+    pub fn calibrates(&self, realtime_clock: bool) -> bool {
+        self.calibrate.unwrap_or_else(|| {
+            self.profile.as_deref().unwrap_or("realtime") == "realtime"
+                && realtime_clock
+                && self.fixed_budget_field().is_none()
+        })
+    }
+
+    pub fn calibration_share(&self) -> f32 {
+        self.calibration_share.unwrap_or(DEFAULT_CALIBRATION_SHARE)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -124,11 +189,13 @@ impl PlannerConfig {
             init_mean: InitMean::Shifted,
             seed: 1,
             kernel: "auto".into(),
+            chunk_rows: 0,
         }
     }
 
-    /// The largest budget measured to plan within a 330 Hz tick on one core of the
-    /// development machine with margin (see the planner benchmark in the README).
+    /// The realtime profile: H 4, and a budget the daemon calibrates at start-up on the
+    /// machine it runs on (see [`crate::calibrate`]). These fixed values are the budget of
+    /// lockstep runs and of configs that disable calibration.
     pub fn realtime() -> PlannerConfig {
         PlannerConfig {
             profile: "realtime".into(),
@@ -174,8 +241,49 @@ impl PlannerConfig {
             output,
             init_mean,
             seed,
-            kernel
+            kernel,
+            chunk_rows
         );
+        c.validate()?;
+        if let Some(share) = s.calibration_share {
+            if !(share.is_finite() && share > 0.0 && share <= 1.0) {
+                return Err(ConfigError::Invalid {
+                    field: "calibration_share",
+                    value: share.to_string(),
+                    why: "must be in (0, 1]".into(),
+                });
+            }
+        }
+        if s.calibrate == Some(true) {
+            if let Some((field, value)) = s.fixed_budget_field() {
+                return Err(ConfigError::Invalid {
+                    field,
+                    value: value.to_string(),
+                    why: "conflicts with planner.calibrate = true: a calibrated budget is chosen by measurement (remove one of them)".into(),
+                });
+            }
+        }
+        Ok(c)
+    }
+
+    pub fn budget(&self) -> Budget {
+        Budget {
+            samples: self.samples,
+            iterations: self.iterations,
+            policy_samples: self.policy_samples,
+            elites: self.elites,
+        }
+    }
+
+    /// This config with another budget, validated.
+    pub fn with_budget(&self, b: Budget) -> Result<PlannerConfig, ConfigError> {
+        let c = PlannerConfig {
+            samples: b.samples,
+            iterations: b.iterations,
+            policy_samples: b.policy_samples,
+            elites: b.elites,
+            ..self.clone()
+        };
         c.validate()?;
         Ok(c)
     }
@@ -253,6 +361,13 @@ impl PlannerConfig {
                 "each must be finite and ≥ 0",
             ));
         }
+        if c.chunk_rows > 8192 {
+            return Err(bad(
+                "chunk_rows",
+                c.chunk_rows,
+                "must be in 0..=8192 (0: automatic)",
+            ));
+        }
         if c.kernel != "auto" && gaitd_mlp::Kernel::from_name(&c.kernel).is_none() {
             return Err(bad(
                 "kernel",
@@ -302,6 +417,34 @@ mod tests {
     }
 
     #[test]
+    fn the_realtime_profile_calibrates_on_the_real_time_clock_unless_a_budget_is_given() {
+        assert!(section("").calibrates(true));
+        assert!(section("profile = \"realtime\"").calibrates(true));
+        assert!(!section("").calibrates(false), "lockstep keeps the fixed budget");
+        assert!(!section("profile = \"paper\"").calibrates(true));
+        assert!(!section("samples = 64").calibrates(true));
+        assert!(!section("calibrate = false").calibrates(true));
+        assert!(section("calibrate = true").calibrates(false));
+        assert!(section("profile = \"paper\"\ncalibrate = true").calibrates(false));
+        assert_eq!(
+            section("iterations = 3").fixed_budget_field(),
+            Some(("iterations", 3))
+        );
+        assert_eq!(section("").calibration_share(), DEFAULT_CALIBRATION_SHARE);
+        let b = Budget {
+            samples: 48,
+            iterations: 3,
+            policy_samples: 6,
+            elites: 10,
+        };
+        let c = PlannerConfig::realtime().with_budget(b).unwrap();
+        assert_eq!((c.budget(), c.horizon), (b, 4));
+        assert!(PlannerConfig::realtime()
+            .with_budget(Budget { elites: 0, ..b })
+            .is_err());
+    }
+
+    #[test]
     fn bad_values_name_the_field() {
         for (text, field) in [
             ("profile = \"fast\"", "fast"),
@@ -313,6 +456,10 @@ mod tests {
             ("sigma_min = 3.0", "sigma_min"),
             ("alphas = [1.0, 1.0, 1.0, 1.0, -1.0, 1.0]", "alphas"),
             ("kernel = \"avx1024\"", "kernel"),
+            ("chunk_rows = 100000", "chunk_rows"),
+            ("calibration_share = 0.0", "calibration_share"),
+            ("calibration_share = 1.5", "calibration_share"),
+            ("calibrate = true\nsamples = 64", "planner.calibrate"),
         ] {
             let e = PlannerConfig::from_section(&section(text))
                 .unwrap_err()
@@ -320,6 +467,7 @@ mod tests {
             assert!(e.contains(field), "{text}: {e}");
         }
         assert!(toml::from_str::<PlannerSection>("typo = 1").is_err());
+        assert!(toml::from_str::<PlannerSection>("calibrate = 1").is_err());
         assert!(toml::from_str::<PlannerSection>("momentum = \"sideways\"").is_err());
     }
 }

@@ -1,9 +1,17 @@
 //! The MPPI gait-adaptation planner (Algorithm 1 of the paper; the crate README states every
 //! detail the paper leaves open). An immutable [`Model`] plus one [`Workspace`] allocated at
-//! start-up: `plan()` allocates nothing, and the same seed gives the same plan.
+//! start-up: `plan()` allocates nothing, and the same seed gives the same plan. [`calibrate`]
+//! sizes the budget to the machine at start-up.
 
+pub mod calibrate;
 pub mod config;
 mod model;
 
-pub use config::{ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, PlannerSection, MAX_HORIZON};
-pub use model::{Fallback, Model, PlanInput, PlanOutput, PlanTimings, PlannerError, Workspace, D};
+pub use calibrate::{Calibration, CalibrationSpec};
+pub use config::{
+    Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, PlannerSection,
+    DEFAULT_CALIBRATION_SHARE, MAX_HORIZON,
+};
+pub use model::{
+    monotonic_ns, Costs, Fallback, Model, PlanInput, PlanOutput, PlanTimings, PlannerError, Workspace, D,
+};

@@ -3,6 +3,8 @@
 //! [`Model::workspace`] at start-up. [`Model::plan`] is Algorithm 1 (see the crate README)
 //! and allocates nothing.
 
+use std::sync::Arc;
+
 use gaitd_mlp::{Activation as MlpActivation, Kernel, LayerSpec, Mlp, MlpError, Scratch};
 use gaitd_weights::obs::{self, slot, ACTION_DIM as A, GAIT_DIM as G, HISTORY as L, OBS_DIM as O};
 use gaitd_weights::{Activation, Dreamer, Network};
@@ -10,7 +12,7 @@ use rand_core::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use crate::config::{InitMean, Momentum, OutputMode, PlannerConfig, MAX_HORIZON};
+use crate::config::{Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, MAX_HORIZON};
 
 /// Values sampled per step: the joint action and the gait vector.
 pub const D: usize = A + G;
@@ -73,6 +75,8 @@ pub struct PlanOutput {
     pub best_return: f32,
     pub elite_return: f32,
     pub timings: PlanTimings,
+    /// Deadline minus the plan's end, ns (negative: it overran); 0 without a deadline.
+    pub slack_ns: i64,
 }
 
 /// What one tick gives the planner.
@@ -88,9 +92,8 @@ pub struct PlanInput<'a> {
     pub deadline_ns: u64,
 }
 
-pub struct Model {
-    cfg: PlannerConfig,
-    kernel: Kernel,
+/// The packed networks: shared by models that differ only in their budget.
+struct Networks {
     /// The cloned policy's first layer factored by frame: a history is 30 frames, and W₁·x is the
     /// sum of one product per frame. `policy_frames` gives all 30 per-frame products of one
     /// new frame (computed once, when the frame arrives); `policy_tails[k − 1]` applies the
@@ -101,12 +104,21 @@ pub struct Model {
     policy_tails: Vec<Mlp>,
     /// The policy after its first layer.
     policy_head: Mlp,
-    policy_b1: Vec<f32>,
-    policy_act1: MlpActivation,
-    hidden1: usize,
     dynamics: Mlp,
     reward: Mlp,
     value: Mlp,
+}
+
+#[derive(Clone)]
+pub struct Model {
+    cfg: PlannerConfig,
+    kernel: Kernel,
+    nets: Arc<Networks>,
+    policy_b1: Vec<f32>,
+    policy_act1: MlpActivation,
+    hidden1: usize,
+    /// Rows of a rollout chunk between two deadline checks.
+    chunk_rows: usize,
     mean: [f32; O],
     inv_std: [f32; O],
     action_clip: f32,
@@ -158,32 +170,72 @@ pub struct Workspace {
     frame: [f32; O],
     /// Whether any observation has arrived since the start or the last reset.
     has_history: bool,
-    /// Running means of one warm-start step, one sampled rollout step and one iteration,
-    /// for the deadline checks.
-    step_estimate: Estimate,
-    rollout_estimate: Estimate,
-    iteration_estimate: Estimate,
+    /// What the pieces of a plan cost, for the deadline checks.
+    costs: Costs,
+    clock: fn() -> u64,
 }
 
-/// How long the next piece of work will take: a running mean plus half, so one slow
-/// iteration (a pre-emption) does not make every later tick fall back.
-#[derive(Debug, Clone, Copy, Default)]
-struct Estimate {
-    mean_ns: f64,
+/// Running estimates of what each piece of a plan costs (ns): one warm-start step (the
+/// policy copies and their dynamics), and per row: sampling a trajectory, one rollout step
+/// (dynamics and reward), the terminal value. Calibration measures them; every plan keeps
+/// them current.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Costs {
+    pub warm_step_ns: f64,
+    pub sample_row_ns: f64,
+    pub rollout_row_ns: f64,
+    pub value_row_ns: f64,
 }
 
-impl Estimate {
-    fn record(&mut self, ns: u64) {
-        self.mean_ns = if self.mean_ns == 0.0 {
-            ns as f64
-        } else {
-            0.95 * self.mean_ns + 0.05 * ns as f64
-        };
+/// A running mean of one piece's cost.
+fn record(mean: &mut f64, ns: f64) {
+    *mean = if *mean == 0.0 {
+        ns
+    } else {
+        // One stall inside a piece (a pre-emption, the machine stopping) moves the mean by
+        // 5 % at most, so it does not make the following ticks fall back.
+        0.95 * *mean + 0.05 * ns.min(2.0 * *mean)
+    };
+}
+
+/// Whether `units` of a piece costing `mean` each, started at `now_ns`, would end after
+/// `deadline_ns` with half a piece to spare (0: no deadline). A piece it refuses is not
+/// measured, so the refusal lowers the estimate a little: an inflated one recovers.
+fn would_miss(mean: &mut f64, units: usize, now_ns: u64, deadline_ns: u64) -> bool {
+    let miss = deadline_ns > 0 && now_ns as f64 + 1.5 * *mean * units as f64 > deadline_ns as f64;
+    if miss {
+        *mean *= 0.99;
+    }
+    miss
+}
+
+/// CLOCK_MONOTONIC in ns: the planner's clock unless a test installs another
+/// ([`Workspace::set_clock`]).
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes only into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+impl Workspace {
+    /// The current cost estimates.
+    pub fn costs(&self) -> Costs {
+        self.costs
     }
 
-    /// Whether work started now would end after `deadline_ns` (0: no deadline).
-    fn would_miss(&self, now_ns: u64, deadline_ns: u64) -> bool {
-        deadline_ns > 0 && now_ns as f64 + 1.5 * self.mean_ns > deadline_ns as f64
+    /// Starts the deadline checks from measured costs (calibration, warm-up) instead of the
+    /// first plans' (cold caches, page faults).
+    pub fn seed_costs(&mut self, c: Costs) {
+        self.costs = c;
+    }
+
+    /// Replaces the clock of the deadline checks and timings (tests drive it by hand).
+    pub fn set_clock(&mut self, clock: fn() -> u64) {
+        self.clock = clock;
     }
 }
 
@@ -205,9 +257,25 @@ fn shift(from: &[[f32; D]; MAX_HORIZON], to: &mut [[f32; D]; MAX_HORIZON], h: us
     }
 }
 
+/// Deadline minus `end_ns` (0 without a deadline).
+fn slack(deadline_ns: u64, end_ns: u64) -> i64 {
+    if deadline_ns == 0 {
+        0
+    } else {
+        (deadline_ns as i128 - end_ns as i128).clamp(i64::MIN as i128, i64::MAX as i128) as i64
+    }
+}
+
 impl PlanOutput {
     /// A tick that sends `action` without planning (see [`Fallback`]).
-    fn unplanned(action: [f32; A], gait: [f32; G], fallback: Fallback, t0: u64) -> PlanOutput {
+    fn unplanned(
+        action: [f32; A],
+        gait: [f32; G],
+        fallback: Fallback,
+        t0: u64,
+        now: u64,
+        deadline_ns: u64,
+    ) -> PlanOutput {
         PlanOutput {
             action,
             gait,
@@ -216,21 +284,12 @@ impl PlanOutput {
             best_return: f32::NAN,
             elite_return: f32::NAN,
             timings: PlanTimings {
-                total_ns: now_ns() - t0,
+                total_ns: now.saturating_sub(t0),
                 ..PlanTimings::default()
             },
+            slack_ns: slack(deadline_ns, now),
         }
     }
-}
-
-fn now_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes only into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 fn activation(a: Activation) -> MlpActivation {
@@ -265,6 +324,17 @@ fn pack_layers(
 
 fn pack(name: &'static str, net: &Network, kernel: Kernel) -> Result<Mlp, PlannerError> {
     pack_layers(name, &net.layers, kernel)
+}
+
+/// Rows of a rollout chunk: `configured`, or (0) the multiple of the kernel's row tile
+/// nearest 48 rows (about 0.1 ms of dynamics and reward on one core of this project's
+/// machines), so every tile stays full and a check comes every tenth of a millisecond.
+fn chunk_rows(configured: usize, kernel: Kernel) -> usize {
+    if configured > 0 {
+        return configured;
+    }
+    let tile = kernel.row_tile();
+    tile * ((48 + tile / 2) / tile).max(1)
 }
 
 /// One linear layer (no bias, no activation) from a weight matrix.
@@ -347,17 +417,21 @@ impl Model {
         for k in 0..=cfg.horizon {
             let _ = discount.push(cfg.gamma.powi(k as i32));
         }
-        Ok(Model {
-            kernel,
+        let nets = Networks {
             policy_frames,
             policy_tails,
             policy_head,
-            policy_b1: first.bias.clone(),
-            policy_act1: activation(first.activation),
-            hidden1: hid,
             dynamics: pack("dynamics", &dreamer.dynamics, kernel)?,
             reward: pack("reward", &dreamer.reward, kernel)?,
             value: pack("value", &dreamer.value, kernel)?,
+        };
+        Ok(Model {
+            kernel,
+            nets: Arc::new(nets),
+            policy_b1: first.bias.clone(),
+            policy_act1: activation(first.activation),
+            hidden1: hid,
+            chunk_rows: chunk_rows(cfg.chunk_rows, kernel),
             mean,
             inv_std,
             action_clip: m.control.action_clip,
@@ -367,8 +441,21 @@ impl Model {
         })
     }
 
+    /// The same networks with another budget (start-up only: it shares the packed weights).
+    pub fn with_budget(&self, b: Budget) -> Result<Model, ConfigError> {
+        Ok(Model {
+            cfg: self.cfg.with_budget(b)?,
+            ..self.clone()
+        })
+    }
+
     pub fn config(&self) -> &PlannerConfig {
         &self.cfg
+    }
+
+    /// Rows of a rollout chunk: the most work between two deadline checks.
+    pub fn chunk_rows(&self) -> usize {
+        self.chunk_rows
     }
 
     pub fn kernel(&self) -> Kernel {
@@ -384,9 +471,10 @@ impl Model {
             c.policy_samples as u64,
             c.iterations as u64,
         );
-        let step = (self.dynamics.macs_per_row() + self.reward.macs_per_row()) as u64;
-        let policy = (L * O * self.hidden1 + self.policy_head.macs_per_row()) as u64;
-        p * h * policy + (p + n * m) * (h * step + self.value.macs_per_row() as u64)
+        let nets = &self.nets;
+        let step = (nets.dynamics.macs_per_row() + nets.reward.macs_per_row()) as u64;
+        let policy = (L * O * self.hidden1 + nets.policy_head.macs_per_row()) as u64;
+        p * h * policy + (p + n * m) * (h * step + nets.value.macs_per_row() as u64)
     }
 
     /// Allocates the one workspace the loop reuses.
@@ -395,6 +483,7 @@ impl Model {
         let (h, m, p) = (c.horizon, c.samples, c.policy_samples);
         let cands = m + p;
         let batch = m.max(p);
+        let nets = &self.nets;
         Workspace {
             rng: Xoshiro256PlusPlus::seed_from_u64(c.seed),
             xs: vec![0.0; cands * h * D].into_boxed_slice(),
@@ -407,15 +496,15 @@ impl Model {
             frames: vec![0.0; p * h * O].into_boxed_slice(),
             zring: vec![0.0; L * L * self.hidden1].into_boxed_slice(),
             z_oldest: 0,
-            s_frames: self.policy_frames.scratch(1),
-            s_tails: self.policy_tails.iter().map(|t| t.scratch(p)).collect(),
-            s_head: self.policy_head.scratch(p),
+            s_frames: nets.policy_frames.scratch(1),
+            s_tails: nets.policy_tails.iter().map(|t| t.scratch(p)).collect(),
+            s_head: nets.policy_head.scratch(p),
             h1: vec![0.0; p * self.hidden1].into_boxed_slice(),
             pre: vec![0.0; self.hidden1].into_boxed_slice(),
             pol_out: vec![0.0; p * A].into_boxed_slice(),
-            s_dynamics: self.dynamics.scratch(batch),
-            s_reward: self.reward.scratch(batch),
-            s_value: self.value.scratch(batch),
+            s_dynamics: nets.dynamics.scratch(batch),
+            s_reward: nets.reward.scratch(batch),
+            s_value: nets.value.scratch(batch),
             mu: [[0.0; D]; MAX_HORIZON],
             sigma: [[0.0; D]; MAX_HORIZON],
             prev_mu: [[0.0; D]; MAX_HORIZON],
@@ -423,9 +512,8 @@ impl Model {
             cloned: [[0.0; A]; MAX_HORIZON],
             frame: [0.0; O],
             has_history: false,
-            step_estimate: Estimate::default(),
-            rollout_estimate: Estimate::default(),
-            iteration_estimate: Estimate::default(),
+            costs: Costs::default(),
+            clock: monotonic_ns,
         }
     }
 
@@ -438,7 +526,7 @@ impl Model {
         self.normalise(o, &mut ws.frame);
         let zlen = L * self.hidden1;
         let slot = if first { 0 } else { ws.z_oldest };
-        match self.policy_frames.forward(&ws.frame, O, 1, &mut ws.s_frames) {
+        match self.nets.policy_frames.forward(&ws.frame, O, 1, &mut ws.s_frames) {
             Ok(z) => ws.zring[slot * zlen..(slot + 1) * zlen].copy_from_slice(z.row(0)),
             Err(_) => ws.zring[slot * zlen..(slot + 1) * zlen].fill(0.0),
         }
@@ -471,7 +559,7 @@ impl Model {
     fn policy_head_rows(&self, ws: &mut Workspace, rows: usize) {
         let hid = self.hidden1;
         gaitd_mlp::activate(self.policy_act1, &mut ws.h1, rows, hid, hid);
-        match self.policy_head.forward(&ws.h1, hid, rows, &mut ws.s_head) {
+        match self.nets.policy_head.forward(&ws.h1, hid, rows, &mut ws.s_head) {
             Ok(out) => {
                 for r in 0..rows {
                     ws.pol_out[r * A..(r + 1) * A].copy_from_slice(out.row(r));
@@ -526,82 +614,54 @@ impl Model {
     pub fn plan(&self, ws: &mut Workspace, input: &PlanInput) -> PlanOutput {
         let c = &self.cfg;
         let (h, m, p) = (c.horizon, c.samples, c.policy_samples);
-        let t0 = now_ns();
+        let clock = ws.clock;
+        let deadline = input.deadline_ns;
+        let t0 = clock();
         if !input.obs.iter().all(|v| v.is_finite()) {
             ws.have_prev = false;
             let action = self.policy_action(ws);
-            return PlanOutput::unplanned(action, input.gait_prev, Fallback::InvalidInput, t0);
+            return PlanOutput::unplanned(
+                action,
+                input.gait_prev,
+                Fallback::InvalidInput,
+                t0,
+                clock(),
+                deadline,
+            );
         }
 
         // No time even for the warm start (the tick woke late): send the previous plan's
         // shifted first action, which is this tick's warm-start mean, and do no work.
         let shifted = c.init_mean == InitMean::Shifted && ws.have_prev;
-        if shifted && ws.step_estimate.would_miss(t0, input.deadline_ns) {
+        if shifted && would_miss(&mut ws.costs.warm_step_ns, 1, t0, deadline) {
             let (action, gait) = split_step(&ws.prev_mu[0]);
             let prev = ws.prev_mu;
             shift(&prev, &mut ws.prev_mu, h);
-            return PlanOutput::unplanned(action, gait, Fallback::Deadline, t0);
+            return PlanOutput::unplanned(action, gait, Fallback::Deadline, t0, clock(), deadline);
         }
 
         // 1. Warm start: Mπ policy copies through the dynamics.
         self.reset_rollout(ws, input, m, p);
         let mut fallback = Fallback::None;
         for k in 0..h {
-            let step_start = now_ns();
+            let step_start = clock();
             // Step 0 always runs: its copy-0 action is the fallback.
-            if k > 0 && ws.step_estimate.would_miss(step_start, input.deadline_ns) {
+            if k > 0 && would_miss(&mut ws.costs.warm_step_ns, 1, step_start, deadline) {
                 fallback = Fallback::Deadline;
                 break;
             }
-            // First hidden layer: the real frames' part (shared), plus at k > 0 each copy's
-            // predicted frames through the last k blocks of W₁.
-            self.shared_first_layer(ws, k);
-            let hid = self.hidden1;
-            let rows = if k == 0 { 1 } else { p };
-            if k == 0 {
-                ws.h1[..hid].copy_from_slice(&ws.pre);
-            } else if let Ok(tail) =
-                self.policy_tails[k - 1].forward(&ws.frames, h * O, p, &mut ws.s_tails[k - 1])
-            {
-                for copy in 0..p {
-                    let row = &mut ws.h1[copy * hid..(copy + 1) * hid];
-                    for ((v, t), s) in row.iter_mut().zip(tail.row(copy)).zip(ws.pre.iter()) {
-                        *v = t + s;
-                    }
-                }
-            }
-            self.policy_head_rows(ws, rows);
-            for copy in 0..p {
-                let r = if k == 0 { 0 } else { copy };
-                let x = ((m + copy) * h + k) * D;
-                for j in 0..A {
-                    let noise = if copy > 0 && k > 0 {
-                        c.sigma_policy * Distribution::<f32>::sample(&StandardNormal, &mut ws.rng)
-                    } else {
-                        0.0
-                    };
-                    let a = ws.pol_out[r * A + j] + noise;
-                    ws.xs[x + j] = if a.is_finite() {
-                        a.clamp(-self.action_clip, self.action_clip)
-                    } else {
-                        0.0
-                    };
-                }
-                ws.xs[x + A..x + D].copy_from_slice(&input.gait_prev);
-            }
-            let x0 = ((m) * h + k) * D;
-            ws.cloned[k].copy_from_slice(&ws.xs[x0..x0 + A]);
-            self.step(ws, input, m, p, k);
+            self.policy_step(ws, input, m, k);
+            self.step(ws, input, m, 0..p, k);
             for copy in 0..p {
                 let f = (copy * h + k) * O;
                 self.normalised(&ws.obs[copy * O..(copy + 1) * O], &mut ws.frames[f..f + O]);
             }
-            ws.step_estimate.record(now_ns() - step_start);
+            record(&mut ws.costs.warm_step_ns, (clock() - step_start) as f64);
         }
-        if fallback == Fallback::None {
-            self.terminal(ws, m, p);
+        if fallback == Fallback::None && !self.terminal(ws, m, p, deadline) {
+            fallback = Fallback::Deadline;
         }
-        let t1 = now_ns();
+        let t1 = clock();
 
         // 2. The initial distribution. Its first action is the warm-start action a tick falls
         // back to when the plan cannot finish in time.
@@ -624,7 +684,9 @@ impl Model {
 
         let (warm_action, warm_gait) = split_step(&ws.mu[0]);
 
-        // 3–5. Iterations: sample, roll out, refit with momentum.
+        // 3–5. Iterations: sample, roll out, refit with momentum. The rollouts check the
+        // deadline before every chunk of rows, so a piece slowed while it runs (the machine
+        // busy elsewhere, a pre-emption) overruns by one chunk at most.
         let mut timings = PlanTimings {
             warm_start_ns: t1 - t0,
             ..PlanTimings::default()
@@ -635,39 +697,26 @@ impl Model {
             if fallback != Fallback::None {
                 break;
             }
-            let start = now_ns();
-            if ws.iteration_estimate.would_miss(start, input.deadline_ns) {
+            let start = clock();
+            if !self.sample(ws, m, deadline) {
                 fallback = Fallback::Deadline;
                 break;
             }
-            self.sample(ws, m);
             self.reset_rollout(ws, input, 0, m);
-            for k in 0..h {
-                // A pre-empted or slowed iteration must not carry the tick past its deadline:
-                // check before every step, not only every iteration.
-                let t = now_ns();
-                if ws.rollout_estimate.would_miss(t, input.deadline_ns) {
-                    fallback = Fallback::Deadline;
-                    break;
-                }
-                self.step(ws, input, 0, m, k);
-                ws.rollout_estimate.record(now_ns() - t);
-            }
-            if fallback != Fallback::None {
+            if !self.rollout(ws, input, m, deadline) || !self.terminal(ws, 0, m, deadline) {
+                fallback = Fallback::Deadline;
                 break;
             }
-            self.terminal(ws, 0, m);
-            let rolled = now_ns();
+            let rolled = clock();
             let Some((b, e)) = self.refit(ws) else {
                 fallback = Fallback::InvalidReturns;
                 break;
             };
             (best, elite_mean) = (b, e);
-            let done = now_ns();
+            let done = clock();
             timings.rollout_ns += rolled - start;
             timings.refit_ns += done - rolled;
             iterations += 1;
-            ws.iteration_estimate.record(done - start);
         }
 
         // 6. Output, and the shifted mean for the next tick.
@@ -685,7 +734,8 @@ impl Model {
         };
         shift(&ws.mu, &mut ws.prev_mu, h);
         ws.have_prev = fallback == Fallback::None;
-        timings.total_ns = now_ns() - t0;
+        let end = clock();
+        timings.total_ns = end - t0;
         PlanOutput {
             action,
             gait,
@@ -694,7 +744,53 @@ impl Model {
             best_return: best,
             elite_return: elite_mean,
             timings,
+            slack_ns: slack(deadline, end),
         }
+    }
+
+    /// The policy copies' actions at warm-start step `k`, written into their candidate rows;
+    /// copy 0's are the actor-divergence reference.
+    fn policy_step(&self, ws: &mut Workspace, input: &PlanInput, m: usize, k: usize) {
+        let c = &self.cfg;
+        let (h, p) = (c.horizon, c.policy_samples);
+        // First hidden layer: the real frames' part (shared), plus at k > 0 each copy's
+        // predicted frames through the last k blocks of W₁.
+        self.shared_first_layer(ws, k);
+        let hid = self.hidden1;
+        let rows = if k == 0 { 1 } else { p };
+        if k == 0 {
+            ws.h1[..hid].copy_from_slice(&ws.pre);
+        } else if let Ok(tail) =
+            self.nets.policy_tails[k - 1].forward(&ws.frames, h * O, p, &mut ws.s_tails[k - 1])
+        {
+            for copy in 0..p {
+                let row = &mut ws.h1[copy * hid..(copy + 1) * hid];
+                for ((v, t), s) in row.iter_mut().zip(tail.row(copy)).zip(ws.pre.iter()) {
+                    *v = t + s;
+                }
+            }
+        }
+        self.policy_head_rows(ws, rows);
+        for copy in 0..p {
+            let r = if k == 0 { 0 } else { copy };
+            let x = ((m + copy) * h + k) * D;
+            for j in 0..A {
+                let noise = if copy > 0 && k > 0 {
+                    c.sigma_policy * Distribution::<f32>::sample(&StandardNormal, &mut ws.rng)
+                } else {
+                    0.0
+                };
+                let a = ws.pol_out[r * A + j] + noise;
+                ws.xs[x + j] = if a.is_finite() {
+                    a.clamp(-self.action_clip, self.action_clip)
+                } else {
+                    0.0
+                };
+            }
+            ws.xs[x + A..x + D].copy_from_slice(&input.gait_prev);
+        }
+        let x0 = (m * h + k) * D;
+        ws.cloned[k].copy_from_slice(&ws.xs[x0..x0 + A]);
     }
 
     /// Every batch row starts at the current observation; candidate returns start at 0.
@@ -705,34 +801,78 @@ impl Model {
         ws.returns[first..first + rows].fill(0.0);
     }
 
-    /// Sample `M` trajectories from N(μ, σ): actions clipped, gaits wrapped.
-    fn sample(&self, ws: &mut Workspace, m: usize) {
+    /// Sample `M` trajectories from N(μ, σ): actions clipped, gaits wrapped. A chunk of rows
+    /// at a time, with a deadline check before each (the paper's 500 × 6 × 15 normal samples
+    /// take about as long as a rollout step). False when the deadline stopped it.
+    fn sample(&self, ws: &mut Workspace, m: usize, deadline: u64) -> bool {
         let h = self.cfg.horizon;
-        for j in 0..m {
-            for k in 0..h {
-                let x = &mut ws.xs[(j * h + k) * D..(j * h + k + 1) * D];
-                for (d, xd) in x.iter_mut().enumerate() {
-                    let e: f32 = StandardNormal.sample(&mut ws.rng);
-                    let v = ws.mu[k][d] + ws.sigma[k][d] * e;
-                    *xd = if d < A {
-                        v.clamp(-self.action_clip, self.action_clip)
-                    } else {
-                        obs::wrap01(v)
-                    };
+        let clock = ws.clock;
+        let mut b = 0;
+        while b < m {
+            let e = (b + self.chunk_rows).min(m);
+            let t = clock();
+            if would_miss(&mut ws.costs.sample_row_ns, e - b, t, deadline) {
+                return false;
+            }
+            for j in b..e {
+                for k in 0..h {
+                    let x = &mut ws.xs[(j * h + k) * D..(j * h + k + 1) * D];
+                    for (d, xd) in x.iter_mut().enumerate() {
+                        let e: f32 = StandardNormal.sample(&mut ws.rng);
+                        let v = ws.mu[k][d] + ws.sigma[k][d] * e;
+                        *xd = if d < A {
+                            v.clamp(-self.action_clip, self.action_clip)
+                        } else {
+                            obs::wrap01(v)
+                        };
+                    }
                 }
             }
+            record(&mut ws.costs.sample_row_ns, (clock() - t) as f64 / (e - b) as f64);
+            b = e;
         }
+        true
     }
 
-    /// One step `k` for batch rows `0..rows`, which are candidates `first..first + rows`:
-    /// ground the step's gait, run dynamics and reward, add the discounted reward and the two
-    /// deployment terms, advance the observations and ground the known slots.
-    fn step(&self, ws: &mut Workspace, input: &PlanInput, first: usize, rows: usize, k: usize) {
+    /// The `rows` sampled trajectories through every step, a chunk of rows at a time, with a
+    /// deadline check before each chunk. False when the deadline stopped it.
+    fn rollout(&self, ws: &mut Workspace, input: &PlanInput, rows: usize, deadline: u64) -> bool {
+        let clock = ws.clock;
+        for k in 0..self.cfg.horizon {
+            let mut b = 0;
+            while b < rows {
+                let e = (b + self.chunk_rows).min(rows);
+                let t = clock();
+                if would_miss(&mut ws.costs.rollout_row_ns, e - b, t, deadline) {
+                    return false;
+                }
+                self.step(ws, input, 0, b..e, k);
+                record(
+                    &mut ws.costs.rollout_row_ns,
+                    (clock() - t) as f64 / (e - b) as f64,
+                );
+                b = e;
+            }
+        }
+        true
+    }
+
+    /// One step `k` for batch rows `rows`, which are candidates `first + rows`: ground the
+    /// step's gait, run dynamics and reward, add the discounted reward and the two deployment
+    /// terms, advance the observations and ground the known slots.
+    fn step(
+        &self,
+        ws: &mut Workspace,
+        input: &PlanInput,
+        first: usize,
+        rows: std::ops::Range<usize>,
+        k: usize,
+    ) {
         let c = &self.cfg;
         let h = c.horizon;
         let freq = input.obs[slot::GAIT_FREQ.start];
         let phase = obs::wrap01(input.clock_phase + freq * self.dt * k as f32);
-        for b in 0..rows {
+        for b in rows.clone() {
             let x = &ws.xs[((first + b) * h + k) * D..((first + b) * h + k + 1) * D];
             let o = &mut ws.obs[b * O..(b + 1) * O];
             let g = [x[A], x[A + 1], x[A + 2]];
@@ -752,20 +892,22 @@ impl Model {
             cloned,
             ..
         } = ws;
+        let n = rows.len();
+        let chunk = &inp[rows.start * IN..];
         let (Ok(delta), Ok(rew)) = (
-            self.dynamics.forward(inp, IN, rows, s_dynamics),
-            self.reward.forward(inp, IN, rows, s_reward),
+            self.nets.dynamics.forward(chunk, IN, n, s_dynamics),
+            self.nets.reward.forward(chunk, IN, n, s_reward),
         ) else {
-            returns[first..first + rows].fill(f32::NAN);
+            returns[first + rows.start..first + rows.end].fill(f32::NAN);
             return;
         };
         let discount = self.discount[k];
         let al = &c.alphas;
-        for b in 0..rows {
+        for (r, b) in rows.enumerate() {
             let cand = first + b;
             let x = &xs[(cand * h + k) * D..(cand * h + k + 1) * D];
-            let r = rew.row(b);
-            let learned = al[0] * r[0] + al[1] * r[1] + al[2] * r[2] + al[3] * r[3];
+            let rw = rew.row(r);
+            let learned = al[0] * rw[0] + al[1] * rw[1] + al[2] * rw[2] + al[3] * rw[3];
             let mut divergence = 0.0;
             for j in 0..A {
                 let d = x[j] - cloned[k][j];
@@ -784,7 +926,7 @@ impl Model {
             returns[cand] += discount * (learned - al[4] * divergence - al[5] * gait_change);
 
             let o = &mut obs[b * O..(b + 1) * O];
-            for (v, dv) in o.iter_mut().zip(delta.row(b)) {
+            for (v, dv) in o.iter_mut().zip(delta.row(r)) {
                 *v += dv;
             }
             for s in [slot::COMMAND, slot::GAIT_FREQ, slot::GAIT_DUTY] {
@@ -800,20 +942,37 @@ impl Model {
         }
     }
 
-    /// Adds γ^H·V(n(ô_H)) to candidates `first..first + rows`.
-    fn terminal(&self, ws: &mut Workspace, first: usize, rows: usize) {
-        for b in 0..rows {
-            self.normalised(&ws.obs[b * O..(b + 1) * O], &mut ws.vin[b * O..(b + 1) * O]);
-        }
+    /// Adds γ^H·V(n(ô_H)) to candidates `first..first + rows`, a chunk at a time with a
+    /// deadline check before each. False when the deadline stopped it.
+    fn terminal(&self, ws: &mut Workspace, first: usize, rows: usize, deadline: u64) -> bool {
+        let clock = ws.clock;
         let discount = self.discount[self.cfg.horizon];
-        match self.value.forward(&ws.vin, O, rows, &mut ws.s_value) {
-            Ok(v) => {
-                for b in 0..rows {
-                    ws.returns[first + b] += discount * v.row(b)[0];
-                }
+        let mut b = 0;
+        while b < rows {
+            let e = (b + self.chunk_rows).min(rows);
+            let t = clock();
+            if would_miss(&mut ws.costs.value_row_ns, e - b, t, deadline) {
+                return false;
             }
-            Err(_) => ws.returns[first..first + rows].fill(f32::NAN),
+            for r in b..e {
+                self.normalised(&ws.obs[r * O..(r + 1) * O], &mut ws.vin[r * O..(r + 1) * O]);
+            }
+            match self
+                .nets
+                .value
+                .forward(&ws.vin[b * O..], O, e - b, &mut ws.s_value)
+            {
+                Ok(v) => {
+                    for r in b..e {
+                        ws.returns[first + r] += discount * v.row(r - b)[0];
+                    }
+                }
+                Err(_) => ws.returns[first + b..first + e].fill(f32::NAN),
+            }
+            record(&mut ws.costs.value_row_ns, (clock() - t) as f64 / (e - b) as f64);
+            b = e;
         }
+        true
     }
 
     /// Top elites, softmax weights, weighted fit, clamp, momentum. Returns (best, elite mean)

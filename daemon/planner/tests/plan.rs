@@ -82,6 +82,129 @@ fn every_kernel_gives_the_same_plan() {
 }
 
 #[test]
+fn chunking_the_rollouts_does_not_change_the_plan() {
+    // 64 samples in chunks of 5 (a remainder chunk), of the kernel's size, and one per step.
+    let d = gaitd_weights::random(4, &[256, 128]).unwrap();
+    let plans: Vec<_> = [5, 0, 8192]
+        .into_iter()
+        .map(|chunk_rows| {
+            run(
+                &Model::new(
+                    &d,
+                    PlannerConfig {
+                        chunk_rows,
+                        ..small()
+                    },
+                )
+                .unwrap(),
+                3,
+            )
+        })
+        .collect();
+    assert_eq!(plans[0], plans[1]);
+    assert_eq!(plans[0], plans[2]);
+}
+
+thread_local! {
+    static READS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+/// A clock that counts its reads and advances 1 µs per read.
+fn counting_clock() -> u64 {
+    READS.with(|r| {
+        r.set(r.get() + 1);
+        r.get() * 1000
+    })
+}
+
+fn reads_of_one_plan(chunk_rows: usize, deadline_ns: u64) -> (u64, gaitd_planner::PlanOutput) {
+    let d = gaitd_weights::random(4, &[32, 16]).unwrap();
+    let cfg = PlannerConfig {
+        iterations: 1,
+        chunk_rows,
+        ..small()
+    };
+    let model = Model::new(&d, cfg).unwrap();
+    let mut ws = model.workspace();
+    ws.set_clock(counting_clock);
+    let o = observation();
+    model.push_observation(&mut ws, &o);
+    READS.with(|r| r.set(0));
+    let mut inp = input(&o);
+    inp.deadline_ns = deadline_ns;
+    let out = model.plan(&mut ws, &inp);
+    (READS.with(|r| r.get()), out)
+}
+
+#[test]
+fn the_deadline_is_checked_before_every_chunk_of_rows() {
+    // 64 samples, horizon 4: 8 chunks of 8 rows against 1 chunk of 64, for the sampling,
+    // each rollout step and the value. Every chunk is one check and one measurement.
+    let (whole, _) = reads_of_one_plan(64, 0);
+    let (chunked, _) = reads_of_one_plan(8, 0);
+    assert_eq!(
+        chunked - whole,
+        2 * (7 + 4 * 7 + 7),
+        "{chunked} against {whole} clock reads"
+    );
+}
+
+#[test]
+fn a_plan_stops_at_the_first_check_after_its_deadline() {
+    // The counting clock passes the deadline in the middle of the rollouts: the next check
+    // stops the plan, so it ends a few reads (one chunk and the bookkeeping) after it.
+    let (full, _) = reads_of_one_plan(8, 0);
+    let deadline = (full / 2) * 1000;
+    let (_, out) = reads_of_one_plan(8, deadline);
+    assert_eq!(out.fallback, Fallback::Deadline);
+    assert!(
+        out.slack_ns < 0 && out.slack_ns >= -4_000,
+        "overran by {} ns, more than a chunk",
+        -out.slack_ns
+    );
+    let (_, out) = reads_of_one_plan(8, 10 * full * 1000);
+    assert_eq!(out.fallback, Fallback::None);
+    assert!(out.slack_ns > 0);
+}
+
+#[test]
+fn an_inflated_cost_estimate_recovers_instead_of_falling_back_forever() {
+    let d = gaitd_weights::random(6, &[64, 32]).unwrap();
+    let model = Model::new(&d, small()).unwrap();
+    let mut ws = model.workspace();
+    let o = observation();
+    model.push_observation(&mut ws, &o);
+    model.plan(&mut ws, &input(&o));
+    let real = ws.costs();
+    // As if the machine had been 200× slower for a while.
+    ws.seed_costs(gaitd_planner::Costs {
+        warm_step_ns: real.warm_step_ns,
+        sample_row_ns: real.sample_row_ns,
+        rollout_row_ns: 200.0 * real.rollout_row_ns,
+        value_row_ns: 200.0 * real.value_row_ns,
+    });
+    let mut outcomes = Vec::new();
+    for _ in 0..300 {
+        model.push_observation(&mut ws, &o);
+        let mut inp = input(&o);
+        // Ten times what the plan really needs.
+        inp.deadline_ns = gaitd_planner::monotonic_ns()
+            + 10 * (real.warm_step_ns * 4.0 + real.rollout_row_ns * 64.0 * 4.0 * 3.0) as u64;
+        outcomes.push(model.plan(&mut ws, &inp).fallback);
+    }
+    assert_eq!(
+        outcomes[0],
+        Fallback::Deadline,
+        "the inflated estimate refuses at first"
+    );
+    let recovered = outcomes.iter().position(|f| *f == Fallback::None);
+    assert!(recovered.is_some(), "never planned again: {:?}", ws.costs());
+    assert!(outcomes[outcomes.len() - 50..]
+        .iter()
+        .all(|f| *f == Fallback::None));
+}
+
+#[test]
 fn the_paper_profile_plans_with_finite_outputs() {
     let d = gaitd_weights::random(5, &[256, 128]).unwrap();
     let model = Model::new(&d, PlannerConfig::paper()).unwrap();

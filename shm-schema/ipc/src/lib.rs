@@ -395,11 +395,17 @@ impl<M: Message + ZeroCopySend + fmt::Debug> Publisher<M> {
     /// Stamps `msg`'s header (session, next sequence number, monotonic time) and sends it.
     /// Returns the sequence number used.
     pub fn publish(&mut self, msg: &mut M) -> Result<u64, IpcError> {
+        msg.header_mut().stamp_ns = monotonic_ns();
+        self.publish_stamped(msg)
+    }
+
+    /// Like [`Publisher::publish`], but keeps the stamp the caller set: a message made on
+    /// one thread and published by another carries the time it was made.
+    pub fn publish_stamped(&mut self, msg: &mut M) -> Result<u64, IpcError> {
         self.seq += 1;
         let h = msg.header_mut();
         h.session = self.session;
         h.seq = self.seq;
-        h.stamp_ns = monotonic_ns();
         self.send_raw(msg)?;
         Ok(self.seq)
     }

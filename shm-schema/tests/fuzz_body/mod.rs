@@ -111,7 +111,7 @@ wire_structs! {
         header, tick, deadline_ns, state_seq, wake_latency_ns, period_ns, compute_ns,
         state_to_cmd_ns, plan_ns, missed_deadlines, stale_state_ticks, rejects, controller_state,
         plan_iterations, gait, gait_freq_hz, plan_best_return, plan_mean_return, plan_fallback,
-        loop_allocations, plan_action,
+        loop_allocations, plan_action, plan_slack_ns, plan_budget, telemetry_dropped,
     }
 }
 

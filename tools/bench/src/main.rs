@@ -9,6 +9,7 @@
 //! Everything runs pinned to one core (`--core`), so the ratios compare like with like.
 
 mod kernels;
+mod overrun;
 mod peak;
 mod plans;
 
@@ -35,6 +36,9 @@ struct Cli {
     /// Plans timed for the realtime profile.
     #[arg(long, default_value_t = 3000)]
     realtime_plans: usize,
+    /// Plans per variant of the deadline-overrun benchmark (0 skips it).
+    #[arg(long, default_value_t = 200)]
+    overrun_plans: usize,
     /// Skip the JAX reference.
     #[arg(long)]
     no_jax: bool,
@@ -47,6 +51,35 @@ struct Cli {
     /// Also write the table (markdown) here.
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+/// "AMD EPYC (x86-64, AVX2 FMA)": the CPU model and the ISA the kernels can use, from
+/// /proc/cpuinfo (every result names the machine it came from).
+fn cpu_description() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.starts_with(key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let model = field("model name").unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let flags = field("flags").unwrap_or_default();
+    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+    let isa: Vec<&str> = ["avx2", "fma", "avx512f"]
+        .into_iter()
+        .filter(|f| has(f))
+        .collect();
+    let cores = info.lines().filter(|l| l.starts_with("processor")).count();
+    format!(
+        "{model} ({}, {cores} CPUs, {})",
+        std::env::consts::ARCH,
+        if isa.is_empty() {
+            "no AVX2".to_string()
+        } else {
+            isa.join(" ").to_uppercase()
+        }
+    )
 }
 
 fn pin(core: usize) -> Result<()> {
@@ -102,8 +135,9 @@ fn main() -> Result<()> {
     pin(cli.core)?;
     let mut out = String::new();
     let title = format!(
-        "gaitd planner benchmark, one table, everything pinned to core {}\n",
-        cli.core
+        "gaitd planner benchmark, one table, everything pinned to core {}\n\nCPU: {}\n",
+        cli.core,
+        cpu_description()
     );
     println!("{title}\n{HEADER}");
     let _ = writeln!(out, "{title}\n{HEADER}");
@@ -216,7 +250,89 @@ fn main() -> Result<()> {
         rust_p50.push((cfg.clone(), r.total.p50));
     }
 
-    // 4. JAX.
+    // 4. The realtime budget calibrated on this core at 330 Hz, with the widest kernel and
+    // with the portable one (the daemon does this at start-up).
+    let period_ns = 1_000_000_000 / 330;
+    for kernel in ["auto", "glam"] {
+        let cfg = PlannerConfig {
+            kernel: kernel.into(),
+            ..PlannerConfig::realtime()
+        };
+        let model = gaitd_planner::Model::new(&dreamer, cfg)?;
+        let spec =
+            gaitd_planner::CalibrationSpec::for_period(period_ns, gaitd_planner::DEFAULT_CALIBRATION_SHARE);
+        let c = gaitd_planner::calibrate::calibrate(
+            &model,
+            &plans::observation(),
+            &spec,
+            gaitd_planner::calibrate::Pacing::real(),
+        )?;
+        let t = c.timing();
+        let b = c.budget();
+        print_row(
+            &mut out,
+            &Row {
+                what: "calibration".into(),
+                by: format!("gaitd ({})", c.kernel),
+                config: format!(
+                    "realtime at 330 Hz, plans on the tick grid: chose H {} {b} ({} sample-steps, rung {} of {}{})",
+                    c.horizon,
+                    c.rungs[c.chosen].sample_steps,
+                    c.chosen,
+                    c.rungs.len() - 1,
+                    if c.verified { "" } else { ", not verified" }
+                ),
+                p50: t.map(|t| t.p50_ns as f64 * 1e-6),
+                p99: t.map(|t| t.p99_ns as f64 * 1e-6),
+                p999: t.map(|t| t.p999_ns as f64 * 1e-6),
+                max: t.map(|t| t.max_ns as f64 * 1e-6),
+                detail: format!(
+                    "p99.9 limit {:.2} ms; {} plans; took {:.2} s",
+                    c.limit_ns as f64 * 1e-6,
+                    t.map_or(0, |t| t.plans),
+                    c.elapsed_ns as f64 * 1e-9
+                ),
+                ..Row::default()
+            },
+        );
+    }
+
+    // 5. Deadline overrun with the core slowed while the plan works.
+    if cli.overrun_plans > 0 {
+        let cfg = PlannerConfig::paper();
+        for (chunk, how) in [
+            (8192, "checked once per rollout step ([D])"),
+            (0, "checked before every chunk of rows"),
+        ] {
+            match overrun::measure(&dreamer, &cfg, chunk, cli.overrun_plans, cli.core) {
+                Ok(r) => print_row(
+                    &mut out,
+                    &Row {
+                        what: "deadline overrun".into(),
+                        by: format!("deadline {how}"),
+                        config: format!(
+                            "paper budget (steps of {} rows{}), deadline at 60 % of the plan, core slowed in bursts, {} plans",
+                            cfg.samples,
+                            if chunk == 0 { format!(", chunks of {}", r.chunk_rows) } else { String::new() },
+                            r.plans
+                        ),
+                        p50: Some(r.overrun.p50),
+                        p99: Some(r.overrun.p99),
+                        p999: Some(r.overrun.p999),
+                        max: Some(r.overrun.max),
+                        detail: format!(
+                            "end − deadline; {} of {} plans ended late, {} by more than the daemon's 0.3 ms plan margin",
+                            r.late, r.plans, r.past_margin
+                        ),
+                        ..Row::default()
+                    },
+                ),
+                Err(e) => println!("deadline overrun: skipped ({e})"),
+            }
+        }
+    }
+
+    // 6. JAX.
     if !cli.no_jax {
         if !cli.jax_python.exists() {
             bail!(

@@ -72,6 +72,10 @@ struct Cli {
     /// No progress lines on stderr.
     #[arg(long)]
     quiet: bool,
+    /// Do not run the stall probe (one SCHED_FIFO 99 thread per CPU that tells the machine's
+    /// stalls apart from the controller's own misses).
+    #[arg(long)]
+    no_stall_probe: bool,
 }
 
 fn fail(code: u8, msg: impl std::fmt::Display) -> ExitCode {
@@ -183,10 +187,20 @@ fn main() -> ExitCode {
         nominal_rate_hz: cli.rate_hz,
         progress: !cli.quiet,
     };
+    let mut probe =
+        (!cli.no_stall_probe).then(|| gaitd_stallprobe::StallProbe::start((1e9 / cli.rate_hz) as u64));
     let recording = match live::record(&opts, &shutdown) {
         Ok(r) => r,
         Err(e) => return fail(3, e),
     };
+    let probe = probe.as_mut().map(|p| {
+        p.stop();
+        gaitd_profile::report::ProbeRecord {
+            realtime: p.realtime,
+            cpus: p.cpus.clone(),
+            stalls: p.stalls(),
+        }
+    });
     if let Some(e) = &recording.failure {
         eprintln!("gaitd-profile: receiving failed, reporting what was recorded: {e}");
     }
@@ -200,6 +214,7 @@ fn main() -> ExitCode {
         requested_duration_s: cli.duration,
         ended: recording.ended,
         nominal_rate_hz: cli.rate_hz,
+        probe,
     };
     let r = &recording.recorder;
     let summary = Summary::new(r, &info);

@@ -4,6 +4,7 @@
 
 use gaitd_schema::validate::{accept, SeqEvent, SeqTracker};
 use gaitd_schema::{LowCmd, Telemetry};
+use gaitd_stallprobe::MissSpan;
 use std::collections::HashMap;
 
 use hdrhistogram::Histogram;
@@ -296,6 +297,13 @@ pub struct Recorder {
     pub miss_times_ns: Vec<u64>,
     /// Times (ns since the first stamp) of the first tick of each restarted daemon.
     pub restart_times_ns: Vec<u64>,
+    /// Where each miss-counter increase happened (monotonic ns), for the stall probe.
+    pub miss_spans: Vec<MissSpan>,
+    /// The planner budget the daemon last reported (`gaitd_schema::plan_budget`; zeros
+    /// without a planner).
+    pub plan_budget: [u32; 5],
+    /// The previous accepted sample of the current session.
+    prev: Option<Telemetry>,
 }
 
 impl Recorder {
@@ -326,6 +334,9 @@ impl Recorder {
             timeline_dropped: 0,
             miss_times_ns: Vec::new(),
             restart_times_ns: Vec::new(),
+            miss_spans: Vec::new(),
+            plan_budget: [0; 5],
+            prev: None,
         }
     }
 
@@ -363,6 +374,7 @@ impl Recorder {
             SeqEvent::NewSession => {
                 self.close_session();
                 self.restarts += 1;
+                self.prev = None;
             }
         }
         // The daemon publishes one all-zero sample while it sets up, before its first tick.
@@ -401,6 +413,13 @@ impl Recorder {
         let missed = self.missed_deadlines();
         if missed > missed_before {
             self.miss_times_ns.push(t_ns);
+            if let Some(span) = self.prev.as_ref().and_then(|p| MissSpan::between(p, t)) {
+                self.miss_spans.push(span);
+            }
+        }
+        self.prev = Some(*t);
+        if t.plan_budget != [0; 5] {
+            self.plan_budget = t.plan_budget;
         }
 
         self.rec(

@@ -139,6 +139,14 @@ pub struct Summary {
     pub missed_deadlines: u64,
     /// Misses per tick run.
     pub miss_rate: f64,
+    /// Of the misses, those inside a machine stall the stall probe saw, and the rest (the
+    /// controller's own); none without a probe.
+    pub missed_during_stalls: Option<u64>,
+    pub missed_own: Option<u64>,
+    /// What the stall probe ran as and saw ("SCHED_FIFO 99 on CPUs [0, 1]: …").
+    pub stall_probe: Option<String>,
+    /// The planner budget the daemon reported ("H 4 N 1 M 16 Mπ 4 elites 4").
+    pub planner_budget: Option<String>,
     pub stale_state_ticks: u64,
     pub loop_allocations: u64,
     pub plan_ticks: u64,
@@ -158,6 +166,34 @@ pub struct RunInfo {
     pub requested_duration_s: f64,
     pub ended: Ended,
     pub nominal_rate_hz: f64,
+    /// The stall probe's record of the run, if one ran.
+    pub probe: Option<ProbeRecord>,
+}
+
+/// What a stall probe beside the run recorded.
+#[derive(Debug, Clone)]
+pub struct ProbeRecord {
+    /// Every probe thread got SCHED_FIFO (its lateness is then the machine's).
+    pub realtime: bool,
+    pub cpus: Vec<usize>,
+    pub stalls: Vec<gaitd_stallprobe::Stall>,
+}
+
+impl ProbeRecord {
+    fn describe(&self) -> String {
+        let worst = self.stalls.iter().map(|s| s.late_ns).max().unwrap_or(0);
+        format!(
+            "{} on CPUs {:?}: {} wake-ups ≥ 1 ms late, worst {:.1} ms",
+            if self.realtime {
+                "SCHED_FIFO 99"
+            } else {
+                "normal priority (real time not permitted: its stalls are the scheduler's too)"
+            },
+            self.cpus,
+            self.stalls.len(),
+            worst as f64 * 1e-6
+        )
+    }
 }
 
 fn finite(v: f64) -> Option<f64> {
@@ -229,6 +265,24 @@ impl Summary {
     pub fn new(r: &Recorder, info: &RunInfo) -> Summary {
         let metrics: Vec<MetricSummary> = r.metrics.iter().map(MetricSummary::new).collect();
         let notes = notes(r, info, &metrics);
+        let attributed = info.probe.as_ref().map(|p| {
+            let (machine, own) = gaitd_stallprobe::attribute(&r.miss_spans, &p.stalls);
+            // Increments the spans could not place (the first tick of a session) count as own.
+            let unplaced = r.missed_deadlines().saturating_sub(machine + own);
+            (machine, own + unplaced)
+        });
+        let b = r.plan_budget;
+        let planner_budget = (b != [0; 5]).then(|| {
+            use gaitd_schema::plan_budget as pb;
+            format!(
+                "H {} N {} M {} Mπ {} elites {}",
+                b[pb::HORIZON],
+                b[pb::ITERATIONS],
+                b[pb::SAMPLES],
+                b[pb::POLICY_SAMPLES],
+                b[pb::ELITES]
+            )
+        });
         Summary {
             format: FORMAT.into(),
             version: FORMAT_VERSION,
@@ -248,6 +302,10 @@ impl Summary {
             restarts: r.restarts,
             missed_deadlines: r.missed_deadlines(),
             miss_rate: r.miss_rate(),
+            missed_during_stalls: attributed.map(|a| a.0),
+            missed_own: attributed.map(|a| a.1),
+            stall_probe: info.probe.as_ref().map(ProbeRecord::describe),
+            planner_budget,
             stale_state_ticks: r.stale_state_ticks(),
             loop_allocations: r.loop_allocations(),
             plan_ticks: r.plan_ticks,
@@ -296,15 +354,28 @@ impl Summary {
     }
 
     fn misses_line(&self) -> String {
+        let split = match (self.missed_during_stalls, self.missed_own) {
+            (Some(m), Some(o)) => format!(": {m} during machine stalls, {o} the controller's own"),
+            _ => String::new(),
+        };
         format!(
-            "deadline misses {} ({:.4} % of ticks); stale-state ticks {}; loop heap operations {}; \
-             plan fallbacks {} of {} planned ticks",
+            "deadline misses {} ({:.4} % of ticks){split}; stale-state ticks {}; loop heap operations {}; \
+             plan fallbacks {} of {} planned ticks ({:.3} %)",
             self.missed_deadlines,
             100.0 * self.miss_rate,
             self.stale_state_ticks,
             self.loop_allocations,
             self.plan_fallbacks,
-            self.plan_ticks
+            self.plan_ticks,
+            100.0 * self.plan_fallbacks as f64 / self.plan_ticks.max(1) as f64
+        )
+    }
+
+    fn probe_line(&self) -> String {
+        format!(
+            "stall probe: {}; planner budget: {}",
+            self.stall_probe.as_deref().unwrap_or("not run"),
+            self.planner_budget.as_deref().unwrap_or("none")
         )
     }
 
@@ -327,11 +398,12 @@ impl Summary {
     }
 
     /// The lines above the table, in both reports.
-    fn overview(&self) -> [String; 5] {
+    fn overview(&self) -> [String; 6] {
         [
             self.rate_line(),
             self.counts_line(),
             self.misses_line(),
+            self.probe_line(),
             self.budget_line(),
             self.ipc_line(),
         ]
@@ -531,6 +603,7 @@ pub(crate) mod tests {
             requested_duration_s: 1.0,
             ended: Ended::Duration,
             nominal_rate_hz: 330.0,
+            probe: None,
         }
     }
 
@@ -553,6 +626,46 @@ pub(crate) mod tests {
         // Empty metrics (no commands were read) are nulls, not NaN.
         let ipc = back.metric("ipc_cmd").unwrap();
         assert_eq!((ipc.count, ipc.p99_us), (0, None));
+    }
+
+    #[test]
+    fn the_stall_probe_splits_the_misses_and_the_budget_is_reported() {
+        let mut r = recorded();
+        let mut t = tel(7, 201, 200, 1);
+        t.plan_budget = [4, 1, 16, 4, 4];
+        r.on_telemetry(&t, t.header.stamp_ns + 4_000);
+        // The one miss is noticed at tick 100: its span runs from tick 99's wake-up.
+        let woke_99 = 1_000_000_000 + 99 * crate::record::tests::P + 40_000;
+        let stall = gaitd_stallprobe::Stall {
+            cpu: 1,
+            woke_ns: woke_99 + 2_000_000,
+            late_ns: 1_500_000,
+        };
+        let with = |stalls: Vec<gaitd_stallprobe::Stall>| RunInfo {
+            probe: Some(ProbeRecord {
+                realtime: true,
+                cpus: vec![0, 1],
+                stalls,
+            }),
+            ..info()
+        };
+        let s = Summary::new(&r, &with(vec![stall]));
+        assert_eq!((s.missed_during_stalls, s.missed_own), (Some(1), Some(0)));
+        assert!(
+            s.text()
+                .contains("1 during machine stalls, 0 the controller's own"),
+            "{}",
+            s.text()
+        );
+        assert!(s
+            .text()
+            .contains("SCHED_FIFO 99 on CPUs [0, 1]: 1 wake-ups ≥ 1 ms late, worst 1.5 ms"));
+        assert_eq!(s.planner_budget.as_deref(), Some("H 4 N 1 M 16 Mπ 4 elites 4"));
+        let s = Summary::new(&r, &with(Vec::new()));
+        assert_eq!((s.missed_during_stalls, s.missed_own), (Some(0), Some(1)));
+        let s = Summary::new(&r, &info());
+        assert_eq!((s.missed_during_stalls, s.stall_probe.as_deref()), (None, None));
+        assert!(s.text().contains("stall probe: not run"));
     }
 
     #[test]

@@ -1,13 +1,9 @@
 //! Verdict arithmetic over recorded telemetry: pure functions, tested on synthetic ticks.
 
 use gaitd_schema::{controller_state as cs, Telemetry};
-
-/// When the tick's LowCmd was published (its header stamp): the daemon's telemetry holds
+/// When a tick woke up and when its LowCmd was published: the daemon's telemetry holds the
 /// deadline, wake-up minus deadline and publish minus wake-up (real-time clocking).
-pub fn sent_ns(t: &Telemetry) -> u64 {
-    let v = t.deadline_ns as i128 + t.wake_latency_ns as i128 + t.compute_ns as i128;
-    v.clamp(0, u64::MAX as i128) as u64
-}
+pub use gaitd_stallprobe::{sent_ns, woke_ns};
 
 /// The controller damps every joint in these states.
 pub fn damping_state(code: u32) -> bool {
@@ -93,11 +89,6 @@ pub struct Miss {
     /// The span the deadline was lost in: the previous tick's wake-up to this tick's command.
     pub from_ns: u64,
     pub to_ns: u64,
-}
-
-/// When a tick woke up.
-pub fn woke_ns(t: &Telemetry) -> u64 {
-    (t.deadline_ns as i128 + t.wake_latency_ns as i128).clamp(0, u64::MAX as i128) as u64
 }
 
 /// Every missed-deadline increment in `w` with its likely cause.

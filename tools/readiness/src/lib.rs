@@ -10,7 +10,6 @@ pub mod limits;
 pub mod observer;
 pub mod procs;
 pub mod report;
-pub mod stallprobe;
 pub mod suite;
 
 use std::process::ExitCode;

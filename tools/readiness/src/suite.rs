@@ -16,7 +16,7 @@ use crate::flood::Flood;
 use crate::observer::{Observer, Shared};
 use crate::procs::{describe, tail, Managed, Spec};
 use crate::report::{CheckResult, Machine, Report, Verdict, FORMAT, FORMAT_VERSION};
-use crate::stallprobe::StallProbe;
+use gaitd_stallprobe::StallProbe;
 
 /// From a new daemon's first state to STANDING (its rise takes 1.5 s by default).
 pub const STAND_BOUND: Duration = Duration::from_secs(5);

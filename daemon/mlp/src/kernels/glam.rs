@@ -7,7 +7,7 @@ use glam::Vec4;
 use crate::PackedLayer;
 
 pub const NR: usize = 12;
-const MR: usize = 4;
+pub const MR: usize = 4;
 
 pub fn gemm(layer: &PackedLayer, x: &[f32], ldx: usize, rows: usize, y: &mut [f32], ldy: usize) {
     let k = layer.k;

@@ -21,6 +21,9 @@ mod x86;
 
 pub const AVX2_NR: usize = 16;
 pub const AVX512_NR: usize = 32;
+/// Rows per register tile.
+pub const AVX2_MR: usize = 6;
+pub const AVX512_MR: usize = 14;
 
 /// Dispatches one layer. `y` has room for `rows` rows of stride `ldy ≥ n_pad`.
 /// Returns whether the kernel applied the layer's activation itself.

@@ -4,11 +4,8 @@
 
 use std::arch::x86_64::*;
 
-use super::{AVX2_NR, AVX512_NR};
+use super::{AVX2_MR, AVX2_NR, AVX512_MR, AVX512_NR};
 use crate::{Activation, PackedLayer};
-
-const AVX2_MR: usize = 6;
-const AVX512_MR: usize = 14;
 
 /// # Safety
 /// The CPU must support AVX2 and FMA; sizes as asserted in `kernels::run`.

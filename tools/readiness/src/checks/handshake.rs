@@ -20,13 +20,14 @@ use crate::suite::Suite;
 const ATTR_VERSION: &str = "gaitd.schema_version";
 const ATTR_LAYOUT: &str = "gaitd.layout_hash";
 
-/// Services of a prefix and the processes that must be attached to each.
+/// Services of a prefix and the iceoryx2 nodes that must be attached to each (the daemon's
+/// telemetry comes from its publisher thread's own node).
 const SERVICES: [(&str, &[&str]); 7] = [
     ("low_state", &["gaitd", "gaitd-sim"]),
     ("low_cmd", &["gaitd", "gaitd-sim"]),
     ("operator", &["gaitd"]),
     ("truth", &["gaitd-sim"]),
-    ("telemetry", &["gaitd"]),
+    ("telemetry", &["gaitd-telemetry"]),
     ("low_state.ready", &["gaitd", "gaitd-sim"]),
     ("low_cmd.ready", &["gaitd", "gaitd-sim"]),
 ];

@@ -434,7 +434,7 @@ fn flood(s: &mut Suite, r: &mut CheckResult, fails: &mut Vec<String>) -> Result<
                     machine + rest
                 ));
             }
-            if !super::alive_rate(st, s.cfg.rate_hz) {
+            if !super::alive(s, &w, st, r) {
                 fails.push(format!("flood: {:.2} Hz", st.hz));
             }
         }

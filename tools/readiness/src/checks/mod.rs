@@ -9,11 +9,13 @@ pub mod second_daemon;
 pub mod stale;
 pub mod sustained;
 
-use crate::analysis::{describe_misses, Miss, RateStats};
+use gaitd_schema::Telemetry;
+
+use crate::analysis::{describe_misses, misses, Miss, RateStats};
 use crate::cli::Check;
 use crate::report::{CheckResult, Verdict};
-use crate::stallprobe;
 use crate::suite::{DaemonExit, Suite};
+use gaitd_stallprobe as stallprobe;
 
 /// A rate is "at rate" within this fraction of the nominal one. Without a missed deadline
 /// the daemon's absolute-deadline timer gives exactly the nominal rate; a skipped deadline in
@@ -30,8 +32,30 @@ pub fn at_rate(r: &RateStats, nominal_hz: f64) -> bool {
     (r.hz / nominal_hz - 1.0).abs() <= RATE_TOL
 }
 
-pub fn alive_rate(r: &RateStats, nominal_hz: f64) -> bool {
+fn alive_rate(r: &RateStats, nominal_hz: f64) -> bool {
     (r.hz / nominal_hz - 1.0).abs() <= ALIVE_TOL
+}
+
+/// The rate rule of the fault checks over the telemetry window `w` (with its `st`): within
+/// [`ALIVE_TOL`] of the nominal rate. With `--excuse-stalls` (and a real-time probe) the
+/// deadlines that the machine's own stalls skipped count as ticks, and the result says so.
+pub fn alive(s: &Suite, w: &[Telemetry], st: &RateStats, r: &mut CheckResult) -> bool {
+    if alive_rate(st, s.cfg.rate_hz) {
+        return true;
+    }
+    if !(s.cfg.excuse_stalls && s.probe.realtime) || st.span_s <= 0.0 {
+        return false;
+    }
+    let (machine, _, _) = attribute(s, &misses(w, s.cfg.period_ns()));
+    let hz = (st.ticks + machine) as f64 / st.span_s;
+    let ok = (hz / s.cfg.rate_hz - 1.0).abs() <= ALIVE_TOL;
+    if ok {
+        r.note(format!(
+            "excused: {:.2} Hz over {:.2} s is {hz:.2} Hz with the {machine} deadlines skipped during machine stalls",
+            st.hz, st.span_s
+        ));
+    }
+    ok
 }
 
 pub fn ms(ns: u64) -> f64 {

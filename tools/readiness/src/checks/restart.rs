@@ -14,7 +14,7 @@ use anyhow::Result;
 use gaitd_schema::{controller_state as cs, operator_mode};
 
 use super::stale::{episode, judge};
-use super::{alive_rate, not_ready};
+use super::{alive, not_ready};
 use crate::analysis::{first_in_state, rate_stats, transitions};
 use crate::cli::Check;
 use crate::observer::Phase;
@@ -38,7 +38,7 @@ fn rate_after(s: &Suite, r: &mut CheckResult, fails: &mut Vec<String>, what: &st
         Some(st) => {
             r.measure(&format!("rate {what}"), st.hz, "Hz");
             r.measure(&format!("missed deadlines {what}"), st.missed as f64, "");
-            if !alive_rate(&st, s.cfg.rate_hz) {
+            if !alive(s, &w, &st, r) {
                 fails.push(format!("{:.2} Hz {what}", st.hz));
             }
             Ok(st.hz)
@@ -192,7 +192,7 @@ pub fn sim(s: &mut Suite) -> Result<CheckResult> {
     match rate_stats(&w) {
         Some(st) => {
             r.measure("rate without a simulator", st.hz, "Hz");
-            if !alive_rate(&st, s.cfg.rate_hz) || st.tick_gaps > 0 {
+            if !alive(s, &w, &st, &mut r) || st.tick_gaps > 0 {
                 fails.push(format!(
                     "without a simulator: {:.2} Hz, {} ticks not received",
                     st.hz, st.tick_gaps

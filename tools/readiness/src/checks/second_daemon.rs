@@ -7,7 +7,7 @@ use std::time::Duration;
 use anyhow::Result;
 use gaitd_schema::controller_state as cs;
 
-use super::{alive_rate, not_ready};
+use super::{alive, not_ready};
 use crate::analysis::{rate_stats, state_counts};
 use crate::cli::Check;
 use crate::procs::{describe, tail};
@@ -91,7 +91,7 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
                     st.tick_gaps
                 ));
             }
-            if !alive_rate(st, s.cfg.rate_hz) {
+            if !alive(s, &w, st, &mut r) {
                 fails.push(format!("the first daemon ticked at {:.1} Hz", st.hz));
             }
             r.measure("first daemon ticks meanwhile", st.ticks as f64, "");

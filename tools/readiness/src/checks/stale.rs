@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use anyhow::Result;
 
-use super::{alive_rate, ms, not_ready};
+use super::{alive, ms, not_ready};
 use crate::analysis::{damping_state, rate_stats, sent_ns, stale_to_damp, transitions, StaleToDamp};
 use crate::cli::Check;
 use crate::observer::Phase;
@@ -151,7 +151,7 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
         Some(st) => {
             r.measure("telemetry rate while stale", st.hz, "Hz");
             r.measure("missed deadlines while stale", st.missed as f64, "");
-            if !alive_rate(&st, s.cfg.rate_hz) || st.tick_gaps > 0 {
+            if !alive(s, &stale, &st, &mut r) || st.tick_gaps > 0 {
                 fails.push(format!(
                     "telemetry while stale: {:.2} Hz, {} ticks not received",
                     st.hz, st.tick_gaps

@@ -2,7 +2,8 @@
 //! SCHED_FIFO 99 when permitted, waking on an absolute grid of the control period and
 //! recording every wake-up that came 1 ms or more late. A deadline the daemon missed while a
 //! probe on some CPU was held off too was lost to the machine (hypervisor, kernel), not to the
-//! loop: the probe does nothing but sleep.
+//! loop: the probe does nothing but sleep. Used by the readiness suite and the profiler
+//! ([`attribute`] splits a run's misses).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -139,6 +140,50 @@ fn probe(
     }
 }
 
+/// A span in which the daemon missed `count` deadlines: from the wake-up of the tick before
+/// to the command of the tick that noticed (CLOCK_MONOTONIC ns).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MissSpan {
+    pub from_ns: u64,
+    pub to_ns: u64,
+    pub count: u64,
+}
+
+impl MissSpan {
+    /// The span of a missed-deadline increment between two consecutive telemetry messages.
+    pub fn between(prev: &gaitd_schema::Telemetry, t: &gaitd_schema::Telemetry) -> Option<MissSpan> {
+        let count = t.missed_deadlines.checked_sub(prev.missed_deadlines)?;
+        (count > 0).then(|| MissSpan {
+            from_ns: woke_ns(prev),
+            to_ns: sent_ns(t),
+            count,
+        })
+    }
+}
+
+/// When a tick woke up.
+pub fn woke_ns(t: &gaitd_schema::Telemetry) -> u64 {
+    (t.deadline_ns as i128 + t.wake_latency_ns as i128).clamp(0, u64::MAX as i128) as u64
+}
+
+/// When a tick's command went out.
+pub fn sent_ns(t: &gaitd_schema::Telemetry) -> u64 {
+    let v = t.deadline_ns as i128 + t.wake_latency_ns as i128 + t.compute_ns as i128;
+    v.clamp(0, u64::MAX as i128) as u64
+}
+
+/// Misses the machine explains (a probe stall overlapping their span) and the rest, the
+/// controller's own.
+pub fn attribute(misses: &[MissSpan], stalls: &[Stall]) -> (u64, u64) {
+    misses.iter().fold((0, 0), |(machine, own), m| {
+        if overlapping(stalls, m.from_ns, m.to_ns).is_some() {
+            (machine + m.count, own)
+        } else {
+            (machine, own + m.count)
+        }
+    })
+}
+
 /// The stall that overlaps [from_ns, to_ns] most, if any.
 pub fn overlapping(stalls: &[Stall], from_ns: u64, to_ns: u64) -> Option<&Stall> {
     stalls
@@ -172,6 +217,40 @@ mod tests {
         assert_eq!(overlapping(&s, 11_000_000, 11_500_000).unwrap().cpu, 1);
         assert!(overlapping(&s, 12_500_000, 13_000_000).is_none());
         assert!(overlapping(&s, 0, 2_000_000).is_none());
+    }
+
+    #[test]
+    fn misses_inside_a_stall_are_the_machines_the_rest_are_the_controllers() {
+        let stalls = [Stall {
+            cpu: 0,
+            woke_ns: 10_000_000,
+            late_ns: 4_000_000,
+        }];
+        let m = |from_ns, to_ns, count| MissSpan {
+            from_ns,
+            to_ns,
+            count,
+        };
+        let misses = [
+            m(5_000_000, 7_000_000, 2),
+            m(20_000_000, 23_000_000, 1),
+            m(9_000_000, 11_000_000, 3),
+        ];
+        assert_eq!(attribute(&misses, &stalls), (5, 1));
+        assert_eq!(attribute(&misses, &[]), (0, 6));
+        use gaitd_schema::Message;
+        let mut a = gaitd_schema::Telemetry::empty(1);
+        let mut b = a;
+        (a.deadline_ns, a.wake_latency_ns, a.missed_deadlines) = (1_000_000, 50_000, 4);
+        (b.deadline_ns, b.wake_latency_ns, b.compute_ns, b.missed_deadlines) =
+            (10_090_909, 10_000, 3_000_000, 6);
+        assert_eq!(MissSpan::between(&a, &b), Some(m(1_050_000, 13_100_909, 2)));
+        assert_eq!(MissSpan::between(&a, &a), None);
+        assert_eq!(
+            MissSpan::between(&b, &a),
+            None,
+            "a restarted daemon's counter goes down"
+        );
     }
 
     #[test]
