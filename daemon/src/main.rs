@@ -113,7 +113,7 @@ fn main() -> ExitCode {
         cfg.planner.profile = Some(p.clone());
     }
     if cfg.planner.kernel.is_none() {
-        if let Ok(k) = std::env::var(KERNEL_ENV) {
+        if let Some(k) = std::env::var(KERNEL_ENV).ok().filter(|k| !k.is_empty()) {
             cfg.planner.kernel = Some(k);
         }
     }

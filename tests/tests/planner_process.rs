@@ -202,6 +202,8 @@ fn a_realtime_daemon_calibrates_its_budget_and_reports_it_in_telemetry() {
         .find(|l| l.trim_start().starts_with("planner realtime (H 4 N "))
         .unwrap_or_else(|| panic!("no planner line:\n{}", d.stdout));
     assert!(line.contains("calibrated"), "{line}");
+    // `cargo test -- --show-output` shows the budget this machine got.
+    println!("{}", line.trim());
     let [h, n, m, p, e] = t.plan_budget;
     let want = format!("(H {h} N {n} M {m} Mπ {p} elites {e},");
     assert!(line.contains(&want), "{line} vs telemetry {:?}", t.plan_budget);

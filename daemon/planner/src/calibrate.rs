@@ -10,11 +10,12 @@
 //! 1. **Probe, upwards.** Each rung plans [`CalibrationSpec::probe_plans`] times (after two
 //!    warm-up plans); the climb stops at the first rung whose median is over the limit.
 //! 2. **Verify, downwards.** The largest probed rung whose probe p90 is within 80 % of the
-//!    limit plans up to [`CalibrationSpec::verify_plans`] times, as many as the time left
-//!    allows. It fits when its p99.9 (interpolated between order statistics) is within the
+//!    limit and the rung below it take turns planning, up to [`CalibrationSpec::verify_plans`]
+//!    times each, as many as the time left allows (so when the larger fails, the smaller has
+//!    been judged on the same stretch of the machine). It fits when its p99.9 (interpolated between order statistics) is within the
 //!    limit: over 200 to 1000 plans that allows one slow plan, close enough to the limit,
-//!    and never two. A rung stops at its second plan over the limit, and the rung below is
-//!    verified next.
+//!    and never two. A rung stops at its second plan over the limit. The larger of the pair
+//!    that fits is chosen; when neither does, the next pair below is verified.
 //!
 //! Plans start on the grid of the control period, as the loop's do, and the thread sleeps in
 //! between: an idle core is not a busy one (a virtual CPU that sleeps is descheduled by its
@@ -30,7 +31,7 @@ use std::fmt::Write as _;
 use gaitd_weights::obs::OBS_DIM;
 
 use crate::config::{Budget, ConfigError};
-use crate::model::{monotonic_ns, Costs, Model, PlanInput};
+use crate::model::{monotonic_ns, Costs, Model, PlanInput, Workspace};
 
 const fn rung(samples: usize, iterations: usize, policy_samples: usize, elites: usize) -> Budget {
     Budget {
@@ -327,22 +328,51 @@ fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
-/// Plans `run.n` times after `run.warm` warm-up plans on the period grid, stopping early at
-/// `run.end_ns` or when too many plans are over the limit. Returns the timing, the plans
-/// over the limit and the costs the plans measured.
-fn time_plans(
-    model: &Model,
-    obs: &[f32; OBS_DIM],
-    run: &Run,
-    pace: Pacing,
-) -> (Option<Timing>, usize, Costs) {
-    let mut ws = model.workspace();
-    ws.set_clock(pace.now);
-    let mut times = Vec::with_capacity(run.n);
-    let mut over = 0;
-    let mut gait = [0.5, 0.0, 0.0];
+/// One rung being timed: its workspace and what its plans took.
+struct Lane<'a> {
+    model: &'a Model,
+    ws: Workspace,
+    times: Vec<u64>,
+    over: usize,
+    gait: [f32; 3],
+    planned: usize,
+}
+
+impl Lane<'_> {
+    fn done(&self, run: &Run) -> bool {
+        self.times.len() >= run.n || self.over > run.max_over
+    }
+}
+
+/// What one lane measured: its timing, its plans over the limit, the costs it measured.
+type LaneResult = (Option<Timing>, usize, Costs);
+
+/// Plans each of `models` `run.n` times after `run.warm` warm-up plans, taking turns on the
+/// period grid (so rungs timed together see the same machine), until each has its plans or
+/// more than `run.max_over` over the limit, or `run.end_ns` passes.
+fn time_plans(models: &[&Model], obs: &[f32; OBS_DIM], run: &Run, pace: Pacing) -> Vec<LaneResult> {
+    let mut lanes: Vec<Lane> = models
+        .iter()
+        .map(|m| {
+            let mut ws = m.workspace();
+            ws.set_clock(pace.now);
+            Lane {
+                model: m,
+                ws,
+                times: Vec::with_capacity(run.n),
+                over: 0,
+                gait: [0.5, 0.0, 0.0],
+                planned: 0,
+            }
+        })
+        .collect();
     let mut next = (pace.now)();
-    for i in 0..run.n + run.warm {
+    let mut turn = 0;
+    while let Some(i) = (0..lanes.len())
+        .map(|k| (turn + k) % lanes.len())
+        .find(|&i| !lanes[i].done(run))
+    {
+        turn = i + 1;
         if run.period_ns > 0 {
             (pace.sleep_until)(next);
             let now = (pace.now)();
@@ -355,28 +385,30 @@ fn time_plans(
         if (pace.now)() >= run.end_ns {
             break;
         }
-        model.push_observation(&mut ws, obs);
-        let out = model.plan(
-            &mut ws,
+        let l = &mut lanes[i];
+        l.model.push_observation(&mut l.ws, obs);
+        let out = l.model.plan(
+            &mut l.ws,
             &PlanInput {
                 obs,
-                clock_phase: (i as f32 * 0.013).fract(),
-                gait_prev: gait,
+                clock_phase: (l.planned as f32 * 0.013).fract(),
+                gait_prev: l.gait,
                 deadline_ns: 0,
             },
         );
-        gait = out.gait;
-        if i >= run.warm {
-            times.push(out.timings.total_ns);
+        l.gait = out.gait;
+        l.planned += 1;
+        if l.planned > run.warm {
+            l.times.push(out.timings.total_ns);
             if out.timings.total_ns > run.limit_ns {
-                over += 1;
-                if over > run.max_over {
-                    break;
-                }
+                l.over += 1;
             }
         }
     }
-    (Timing::of(&mut times), over, ws.costs())
+    lanes
+        .into_iter()
+        .map(|mut l| (Timing::of(&mut l.times), l.over, l.ws.costs()))
+        .collect()
 }
 
 /// Times the ladder for `model`'s weights and horizon from the observation `obs` (see the
@@ -418,7 +450,7 @@ pub fn calibrate(
             end_ns: probe_end,
             period_ns: spec.period_ns,
         };
-        let (t, _, costs) = time_plans(m, obs, &run, pace);
+        let (t, _, costs) = time_plans(&[m], obs, &run, pace)[0];
         let Some(t) = t else { break };
         (r.probe, r.costs) = (Some(t), costs);
         if t.p50_ns > spec.limit_ns {
@@ -428,17 +460,28 @@ pub fn calibrate(
         r.verdict = Verdict::Probed;
     }
 
-    // 2. Verify downwards from the largest promising rung.
+    // 2. Verify downwards from the largest promising rung, together with the rung below it
+    // (they take turns), so that when the larger one fails late the smaller one is judged
+    // already and on the same stretch of the machine.
     let promising = |r: &RungResult| {
         r.probe
             .is_some_and(|p| p.p90_ns as f64 <= 0.8 * spec.limit_ns as f64)
     };
     let mut i = rungs.iter().rposition(promising).unwrap_or(0);
     let mut verified = false;
-    let chosen = loop {
+    let chosen = 'search: loop {
         let left = end.saturating_sub((pace.now)());
         let slot = spec.period_ns.max(rungs[i].probe.map_or(0, |p| p.p50_ns)).max(1);
-        let n = spec.verify_plans.min(((left / slot) as usize).saturating_sub(2));
+        let plans = |lanes: usize| {
+            spec.verify_plans
+                .min(((left / slot) as usize / lanes).saturating_sub(2))
+        };
+        // The pair when both can get enough plans, else this rung alone.
+        let (pair, n): (&[usize], usize) = if i > 0 && plans(2) >= spec.min_verify_plans {
+            (&[i, i - 1], plans(2))
+        } else {
+            (&[i], plans(1))
+        };
         if n < spec.min_verify_plans {
             // Out of time: this rung (promising on its probe, below any that failed),
             // unverified.
@@ -453,26 +496,38 @@ pub fn calibrate(
             end_ns: end,
             period_ns: spec.period_ns,
         };
-        let (t, over, costs) = time_plans(&models[i], obs, &run, pace);
-        let r = &mut rungs[i];
-        (r.verify, r.over_limit, r.costs) = (t, over, costs);
-        let within = over <= run.max_over && t.is_some_and(|t| t.p999_ns <= spec.limit_ns);
-        if within && t.is_some_and(|t| t.plans >= spec.min_verify_plans) {
-            r.verdict = Verdict::Fits;
+        let lanes: Vec<&Model> = pair.iter().map(|&k| &models[k]).collect();
+        let results = time_plans(&lanes, obs, &run, pace);
+        for (&k, &(t, over, costs)) in pair.iter().zip(&results) {
+            let r = &mut rungs[k];
+            (r.verify, r.over_limit, r.costs) = (t, over, costs);
+            let within = over <= run.max_over && t.is_some_and(|t| t.p999_ns <= spec.limit_ns);
+            r.verdict = match (within, t.is_some_and(|t| t.plans >= spec.min_verify_plans)) {
+                (true, true) => Verdict::Fits,
+                // Stopped by the time limit before enough plans: not judged.
+                (true, false) => Verdict::Probed,
+                (false, _) => Verdict::TooSlow,
+            };
+        }
+        // The larger of the pair comes first: the first that fits is the choice.
+        if let Some(&k) = pair.iter().find(|&&k| rungs[k].verdict == Verdict::Fits) {
             verified = true;
-            break i;
+            break 'search k;
         }
-        if within {
-            // Stopped by the time limit before enough plans: not judged.
-            r.verdict = Verdict::Probed;
-            break i;
+        let lowest = *pair.last().unwrap_or(&0);
+        if pair.iter().any(|&k| rungs[k].verdict == Verdict::Probed) {
+            // Time ran out: the largest rung of the pair not found too slow, unverified.
+            break pair
+                .iter()
+                .copied()
+                .find(|&k| rungs[k].verdict != Verdict::TooSlow)
+                .unwrap_or(lowest);
         }
-        r.verdict = Verdict::TooSlow;
-        if i == 0 {
+        if lowest == 0 {
             // Nothing fits: the smallest rung, with the verdict saying so.
             break 0;
         }
-        i -= 1;
+        i = lowest - 1;
     };
     Ok(Calibration {
         limit_ns: spec.limit_ns,
@@ -559,7 +614,7 @@ mod tests {
             end_ns: u64::MAX,
             period_ns: 0,
         };
-        let (t, _, _) = time_plans(&m.with_budget(b).unwrap(), &observation(), &run, FAKE);
+        let (t, _, _) = time_plans(&[&m.with_budget(b).unwrap()], &observation(), &run, FAKE)[0];
         let t = t.unwrap();
         assert_eq!(t.p50_ns, t.max_ns);
         t.p50_ns
