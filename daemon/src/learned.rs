@@ -168,7 +168,11 @@ impl Learned {
     pub fn calibrate(&mut self, period_ns: u64, share: f32) -> Result<(), LearnedError> {
         let o = self.standing_observation();
         let spec = CalibrationSpec::for_period(period_ns, share);
-        let cal = calibrate(&self.model, &o, &spec, Pacing::real())?;
+        let pace = Pacing {
+            now: gaitd_ipc::monotonic_ns,
+            sleep_until: gaitd_ipc::sleep_until,
+        };
+        let cal = calibrate(&self.model, &o, &spec, pace)?;
         self.model = self.model.with_budget(cal.budget())?;
         self.ws = self.model.workspace();
         self.ws.seed_costs(cal.costs);

@@ -31,7 +31,7 @@ use std::fmt::Write as _;
 use gaitd_weights::obs::OBS_DIM;
 
 use crate::config::{Budget, ConfigError};
-use crate::model::{monotonic_ns, Costs, Model, PlanInput, Workspace};
+use crate::model::{Costs, Model, PlanInput, Workspace};
 
 const fn rung(samples: usize, iterations: usize, policy_samples: usize, elites: usize) -> Budget {
     Budget {
@@ -295,37 +295,12 @@ struct Run {
     period_ns: u64,
 }
 
-/// The clock and the sleep of a calibration (tests pass simulated ones).
+/// The clock and the absolute sleep of a calibration: the daemon passes CLOCK_MONOTONIC
+/// (`gaitd_ipc::monotonic_ns`, `gaitd_ipc::sleep_until`), tests simulated ones.
 #[derive(Clone, Copy)]
 pub struct Pacing {
     pub now: fn() -> u64,
     pub sleep_until: fn(u64),
-}
-
-impl Pacing {
-    /// CLOCK_MONOTONIC and an absolute sleep on it.
-    pub fn real() -> Pacing {
-        Pacing {
-            now: monotonic_ns,
-            sleep_until: sleep_until_ns,
-        }
-    }
-}
-
-fn sleep_until_ns(deadline_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
-    };
-    // SAFETY: plain syscall with a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
-    unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            std::ptr::null_mut(),
-        );
-    }
 }
 
 /// One rung being timed: its workspace and what its plans took.
@@ -803,7 +778,12 @@ mod tests {
             min_verify_plans: 50,
             period_ns: 0,
         };
-        let c = calibrate(&m, &observation(), &s, Pacing::real()).unwrap();
+        // Back to back (period 0): nothing sleeps.
+        let real = Pacing {
+            now: crate::monotonic_ns,
+            sleep_until: |_| {},
+        };
+        let c = calibrate(&m, &observation(), &s, real).unwrap();
         let r = &c.rungs[c.chosen];
         if c.verified {
             assert!(r.verify.unwrap().p999_ns <= s.limit_ns, "{}", c.table());

@@ -88,6 +88,10 @@ pub struct PlannerConfig {
     /// Rows of a rollout step run between two deadline checks; 0 picks a multiple of the
     /// kernel's row tile near 48. A value ≥ `samples` checks once per step.
     pub chunk_rows: usize,
+    /// A piece of a plan starts only if this many times its cost estimate still fits before
+    /// the deadline: it may run that much slower than usual (a busy host, cold caches) and
+    /// still end in time. The pieces are small, so the reserve is a few tenths of a ms.
+    pub deadline_safety: f32,
 }
 
 /// The `[planner]` table: a profile name plus optional overrides.
@@ -115,6 +119,7 @@ pub struct PlannerSection {
     pub seed: Option<u64>,
     pub kernel: Option<String>,
     pub chunk_rows: Option<usize>,
+    pub deadline_safety: Option<f32>,
     /// Size the budget (samples, iterations, policy copies) by timing plans at start-up.
     /// Unset: yes for the realtime profile under the real-time clock when no budget field
     /// is given.
@@ -190,6 +195,9 @@ impl PlannerConfig {
             seed: 1,
             kernel: "auto".into(),
             chunk_rows: 0,
+            // `make bench`, "deadline overrun": with [D]'s 1.5 a slowed core made 3 % of the
+            // plans cut by their deadline end more than 0.3 ms late; with 4, none of 600.
+            deadline_safety: 4.0,
         }
     }
 
@@ -242,7 +250,8 @@ impl PlannerConfig {
             init_mean,
             seed,
             kernel,
-            chunk_rows
+            chunk_rows,
+            deadline_safety
         );
         c.validate()?;
         if let Some(share) = s.calibration_share {
@@ -361,6 +370,9 @@ impl PlannerConfig {
                 "each must be finite and ≥ 0",
             ));
         }
+        if !(c.deadline_safety.is_finite() && (1.0..=100.0).contains(&c.deadline_safety)) {
+            return Err(bad("deadline_safety", c.deadline_safety, "must be in 1..=100"));
+        }
         if c.chunk_rows > 8192 {
             return Err(bad(
                 "chunk_rows",
@@ -457,6 +469,7 @@ mod tests {
             ("alphas = [1.0, 1.0, 1.0, 1.0, -1.0, 1.0]", "alphas"),
             ("kernel = \"avx1024\"", "kernel"),
             ("chunk_rows = 100000", "chunk_rows"),
+            ("deadline_safety = 0.5", "deadline_safety"),
             ("calibration_share = 0.0", "calibration_share"),
             ("calibration_share = 1.5", "calibration_share"),
             ("calibrate = true\nsamples = 64", "planner.calibrate"),

@@ -198,11 +198,11 @@ fn record(mean: &mut f64, ns: f64) {
     };
 }
 
-/// Whether `units` of a piece costing `mean` each, started at `now_ns`, would end after
-/// `deadline_ns` with half a piece to spare (0: no deadline). A piece it refuses is not
+/// Whether `units` of a piece costing `mean` each, started at `now_ns`, would not fit before
+/// `deadline_ns` with `safety` times its estimate (0: no deadline). A piece it refuses is not
 /// measured, so the refusal lowers the estimate a little: an inflated one recovers.
-fn would_miss(mean: &mut f64, units: usize, now_ns: u64, deadline_ns: u64) -> bool {
-    let miss = deadline_ns > 0 && now_ns as f64 + 1.5 * *mean * units as f64 > deadline_ns as f64;
+fn would_miss(safety: f32, mean: &mut f64, units: usize, now_ns: u64, deadline_ns: u64) -> bool {
+    let miss = deadline_ns > 0 && now_ns as f64 + safety as f64 * *mean * units as f64 > deadline_ns as f64;
     if miss {
         *mean *= 0.99;
     }
@@ -633,7 +633,7 @@ impl Model {
         // No time even for the warm start (the tick woke late): send the previous plan's
         // shifted first action, which is this tick's warm-start mean, and do no work.
         let shifted = c.init_mean == InitMean::Shifted && ws.have_prev;
-        if shifted && would_miss(&mut ws.costs.warm_step_ns, 1, t0, deadline) {
+        if shifted && would_miss(c.deadline_safety, &mut ws.costs.warm_step_ns, 1, t0, deadline) {
             let (action, gait) = split_step(&ws.prev_mu[0]);
             let prev = ws.prev_mu;
             shift(&prev, &mut ws.prev_mu, h);
@@ -646,7 +646,15 @@ impl Model {
         for k in 0..h {
             let step_start = clock();
             // Step 0 always runs: its copy-0 action is the fallback.
-            if k > 0 && would_miss(&mut ws.costs.warm_step_ns, 1, step_start, deadline) {
+            if k > 0
+                && would_miss(
+                    c.deadline_safety,
+                    &mut ws.costs.warm_step_ns,
+                    1,
+                    step_start,
+                    deadline,
+                )
+            {
                 fallback = Fallback::Deadline;
                 break;
             }
@@ -805,13 +813,14 @@ impl Model {
     /// at a time, with a deadline check before each (the paper's 500 × 6 × 15 normal samples
     /// take about as long as a rollout step). False when the deadline stopped it.
     fn sample(&self, ws: &mut Workspace, m: usize, deadline: u64) -> bool {
+        let c = &self.cfg;
         let h = self.cfg.horizon;
         let clock = ws.clock;
         let mut b = 0;
         while b < m {
             let e = (b + self.chunk_rows).min(m);
             let t = clock();
-            if would_miss(&mut ws.costs.sample_row_ns, e - b, t, deadline) {
+            if would_miss(c.deadline_safety, &mut ws.costs.sample_row_ns, e - b, t, deadline) {
                 return false;
             }
             for j in b..e {
@@ -837,13 +846,20 @@ impl Model {
     /// The `rows` sampled trajectories through every step, a chunk of rows at a time, with a
     /// deadline check before each chunk. False when the deadline stopped it.
     fn rollout(&self, ws: &mut Workspace, input: &PlanInput, rows: usize, deadline: u64) -> bool {
+        let c = &self.cfg;
         let clock = ws.clock;
         for k in 0..self.cfg.horizon {
             let mut b = 0;
             while b < rows {
                 let e = (b + self.chunk_rows).min(rows);
                 let t = clock();
-                if would_miss(&mut ws.costs.rollout_row_ns, e - b, t, deadline) {
+                if would_miss(
+                    c.deadline_safety,
+                    &mut ws.costs.rollout_row_ns,
+                    e - b,
+                    t,
+                    deadline,
+                ) {
                     return false;
                 }
                 self.step(ws, input, 0, b..e, k);
@@ -945,13 +961,14 @@ impl Model {
     /// Adds γ^H·V(n(ô_H)) to candidates `first..first + rows`, a chunk at a time with a
     /// deadline check before each. False when the deadline stopped it.
     fn terminal(&self, ws: &mut Workspace, first: usize, rows: usize, deadline: u64) -> bool {
+        let c = &self.cfg;
         let clock = ws.clock;
         let discount = self.discount[self.cfg.horizon];
         let mut b = 0;
         while b < rows {
             let e = (b + self.chunk_rows).min(rows);
             let t = clock();
-            if would_miss(&mut ws.costs.value_row_ns, e - b, t, deadline) {
+            if would_miss(c.deadline_safety, &mut ws.costs.value_row_ns, e - b, t, deadline) {
                 return false;
             }
             for r in b..e {

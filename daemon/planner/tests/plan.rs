@@ -118,10 +118,19 @@ fn counting_clock() -> u64 {
 }
 
 fn reads_of_one_plan(chunk_rows: usize, deadline_ns: u64) -> (u64, gaitd_planner::PlanOutput) {
+    reads_of_one_plan_with(chunk_rows, deadline_ns, PlannerConfig::paper().deadline_safety)
+}
+
+fn reads_of_one_plan_with(
+    chunk_rows: usize,
+    deadline_ns: u64,
+    deadline_safety: f32,
+) -> (u64, gaitd_planner::PlanOutput) {
     let d = gaitd_weights::random(4, &[32, 16]).unwrap();
     let cfg = PlannerConfig {
         iterations: 1,
         chunk_rows,
+        deadline_safety,
         ..small()
     };
     let model = Model::new(&d, cfg).unwrap();
@@ -151,17 +160,21 @@ fn the_deadline_is_checked_before_every_chunk_of_rows() {
 
 #[test]
 fn a_plan_stops_at_the_first_check_after_its_deadline() {
-    // The counting clock passes the deadline in the middle of the rollouts: the next check
-    // stops the plan, so it ends a few reads (one chunk and the bookkeeping) after it.
+    // The counting clock passes the deadline in the middle of the rollouts. Without a reserve
+    // (safety 1) the next check stops the plan, so it ends a few reads (one chunk and the
+    // bookkeeping) after it; with the default reserve it stops before it.
     let (full, _) = reads_of_one_plan(8, 0);
     let deadline = (full / 2) * 1000;
-    let (_, out) = reads_of_one_plan(8, deadline);
+    let (_, out) = reads_of_one_plan_with(8, deadline, 1.0);
     assert_eq!(out.fallback, Fallback::Deadline);
     assert!(
         out.slack_ns < 0 && out.slack_ns >= -4_000,
         "overran by {} ns, more than a chunk",
         -out.slack_ns
     );
+    let (_, out) = reads_of_one_plan(8, deadline);
+    assert_eq!(out.fallback, Fallback::Deadline);
+    assert!(out.slack_ns >= 0, "{} ns late despite the reserve", -out.slack_ns);
     let (_, out) = reads_of_one_plan(8, 10 * full * 1000);
     assert_eq!(out.fallback, Fallback::None);
     assert!(out.slack_ns > 0);

@@ -251,8 +251,9 @@ fn main() -> Result<()> {
     }
 
     // 4. The realtime budget calibrated on this core at 330 Hz, with the widest kernel and
-    // with the portable one (the daemon does this at start-up).
+    // with the portable one, at SCHED_FIFO 80 where permitted (as the daemon does at start-up).
     let period_ns = 1_000_000_000 / 330;
+    let fifo = overrun::set_fifo(80);
     for kernel in ["auto", "glam"] {
         let cfg = PlannerConfig {
             kernel: kernel.into(),
@@ -261,12 +262,11 @@ fn main() -> Result<()> {
         let model = gaitd_planner::Model::new(&dreamer, cfg)?;
         let spec =
             gaitd_planner::CalibrationSpec::for_period(period_ns, gaitd_planner::DEFAULT_CALIBRATION_SHARE);
-        let c = gaitd_planner::calibrate::calibrate(
-            &model,
-            &plans::observation(),
-            &spec,
-            gaitd_planner::calibrate::Pacing::real(),
-        )?;
+        let pace = gaitd_planner::calibrate::Pacing {
+            now: gaitd_ipc::monotonic_ns,
+            sleep_until: gaitd_ipc::sleep_until,
+        };
+        let c = gaitd_planner::calibrate::calibrate(&model, &plans::observation(), &spec, pace)?;
         let t = c.timing();
         let b = c.budget();
         print_row(
@@ -287,23 +287,35 @@ fn main() -> Result<()> {
                 p999: t.map(|t| t.p999_ns as f64 * 1e-6),
                 max: t.map(|t| t.max_ns as f64 * 1e-6),
                 detail: format!(
-                    "p99.9 limit {:.2} ms; {} plans; took {:.2} s",
+                    "p99.9 limit {:.2} ms; {} plans; took {:.2} s; {}",
                     c.limit_ns as f64 * 1e-6,
                     t.map_or(0, |t| t.plans),
-                    c.elapsed_ns as f64 * 1e-9
+                    c.elapsed_ns as f64 * 1e-9,
+                    if fifo { "SCHED_FIFO 80" } else { "normal priority" }
                 ),
                 ..Row::default()
             },
         );
     }
 
+    overrun::set_normal();
+
     // 5. Deadline overrun with the core slowed while the plan works.
     if cli.overrun_plans > 0 {
         let cfg = PlannerConfig::paper();
-        for (chunk, how) in [
-            (8192, "checked once per rollout step ([D])"),
-            (0, "checked before every chunk of rows"),
-        ] {
+        let variants = [
+            (8192, 1.5, "checked once per rollout step, 1.5× reserve ([D])"),
+            (
+                0,
+                cfg.deadline_safety,
+                "checked before every chunk of rows, 4× reserve",
+            ),
+        ];
+        for (chunk, safety, how) in variants {
+            let cfg = PlannerConfig {
+                deadline_safety: safety,
+                ..cfg.clone()
+            };
             match overrun::measure(&dreamer, &cfg, chunk, cli.overrun_plans, cli.core) {
                 Ok(r) => print_row(
                     &mut out,

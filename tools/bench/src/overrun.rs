@@ -1,6 +1,6 @@
 //! How far a plan runs past its deadline when its core is slowed while it works, with the
-//! deadline checked once per rollout step (the planner of [D]) or before every chunk of
-//! rows (now).
+//! deadline checked once per rollout step with a 1.5× reserve (the planner of [D]) or before
+//! every chunk of rows with the default reserve (now).
 //!
 //! The planner thread runs at SCHED_FIFO 10 on the benchmark's core. A disturber thread on
 //! the same core at SCHED_FIFO 20 steals it in fine slices during random bursts: it spins
@@ -30,7 +30,7 @@ pub struct OverrunResult {
     pub chunk_rows: usize,
 }
 
-fn set_fifo(priority: i32) -> bool {
+pub fn set_fifo(priority: i32) -> bool {
     let param = libc::sched_param {
         sched_priority: priority,
     };
@@ -38,7 +38,7 @@ fn set_fifo(priority: i32) -> bool {
     unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) == 0 }
 }
 
-fn set_normal() {
+pub fn set_normal() {
     let param = libc::sched_param { sched_priority: 0 };
     // SAFETY: as above.
     unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &param) };

@@ -187,8 +187,7 @@ fn main() -> ExitCode {
         nominal_rate_hz: cli.rate_hz,
         progress: !cli.quiet,
     };
-    let mut probe =
-        (!cli.no_stall_probe).then(|| gaitd_stallprobe::StallProbe::start((1e9 / cli.rate_hz) as u64));
+    let mut probe = (!cli.no_stall_probe).then(gaitd_stallprobe::StallProbe::start);
     let recording = match live::record(&opts, &shutdown) {
         Ok(r) => r,
         Err(e) => return fail(3, e),

@@ -279,8 +279,6 @@ pub struct Recorder {
     pub rejected: u64,
     /// Samples from before the run started (the service's history), skipped.
     pub history_skipped: u64,
-    /// The daemon's set-up sample (all timing fields zero), skipped.
-    pub warmup_skipped: u64,
     /// New daemon sessions after the first.
     pub restarts: u64,
     /// Ticks without a deadline (the daemon in lockstep).
@@ -322,7 +320,6 @@ impl Recorder {
             lost: 0,
             rejected: 0,
             history_skipped: 0,
-            warmup_skipped: 0,
             restarts: 0,
             lockstep_ticks: 0,
             plan_ticks: 0,
@@ -346,6 +343,11 @@ impl Recorder {
 
     fn rec(&mut self, id: MetricId, ns: i64) {
         self.metrics[id as usize].record(ns);
+    }
+
+    /// The first recorded telemetry stamp (monotonic ns), once the run has started.
+    pub fn first_stamp_ns(&self) -> Option<u64> {
+        self.first_stamp_ns
     }
 
     /// Whether any tick was recorded (the run has started).
@@ -376,11 +378,6 @@ impl Recorder {
                 self.restarts += 1;
                 self.prev = None;
             }
-        }
-        // The daemon publishes one all-zero sample while it sets up, before its first tick.
-        if t.period_ns == 0 && t.compute_ns == 0 && t.deadline_ns == 0 && t.tick == 0 {
-            self.warmup_skipped += 1;
-            return;
         }
         let missed_before = self.missed_deadlines();
         let session = match &mut self.session {
@@ -707,14 +704,9 @@ pub(crate) mod tests {
             r.on_telemetry(&t, t.header.stamp_ns);
         }
         assert_eq!(r.missed_deadlines(), 2);
-        // A new daemon: set-up sample, then ticks from 0 with their own counters.
-        let mut warm = Telemetry::empty(9);
-        warm.header.seq = 1;
-        warm.header.stamp_ns = 2_000_000_000;
-        r.on_telemetry(&warm, 2_000_000_000);
-        assert_eq!(r.warmup_skipped, 1);
+        // A new daemon: ticks from 0 with their own counters.
         for k in 0..10 {
-            let mut t = tel(9, k + 2, k, if k < 5 { 0 } else { 1 });
+            let mut t = tel(9, k + 1, k, if k < 5 { 0 } else { 1 });
             t.header.stamp_ns += 1_000_000_000;
             t.stale_state_ticks = k;
             t.loop_allocations = 3;

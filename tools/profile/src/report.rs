@@ -147,6 +147,9 @@ pub struct Summary {
     pub stall_probe: Option<String>,
     /// The planner budget the daemon reported ("H 4 N 1 M 16 Mπ 4 elites 4").
     pub planner_budget: Option<String>,
+    /// One line per miss-counter increase (the first [`MAX_MISS_LINES`]): when, how many, and
+    /// what the stall probe saw then.
+    pub miss_lines: Vec<String>,
     pub stale_state_ticks: u64,
     pub loop_allocations: u64,
     pub plan_ticks: u64,
@@ -170,6 +173,35 @@ pub struct RunInfo {
     pub probe: Option<ProbeRecord>,
 }
 
+/// Misses listed one by one in the report; the counts cover them all.
+pub const MAX_MISS_LINES: usize = 100;
+
+/// "at 7.66 s: 2 missed; the probe on CPU 1 was 1.3 ms late then: a machine stall".
+fn miss_lines(r: &Recorder, probe: Option<&ProbeRecord>) -> Vec<String> {
+    let t0 = r.first_stamp_ns().unwrap_or(0);
+    r.miss_spans
+        .iter()
+        .take(MAX_MISS_LINES)
+        .map(|m| {
+            let at = m.to_ns.saturating_sub(t0) as f64 * 1e-9;
+            let why = match probe.map(|p| gaitd_stallprobe::overlapping(&p.stalls, m.from_ns, m.to_ns)) {
+                Some(Some(st)) => format!(
+                    "the probe on CPU {} was {:.2} ms late then: a machine stall",
+                    st.cpu,
+                    st.late_ns as f64 * 1e-6
+                ),
+                Some(None) => "no probe stall then: the controller's own".into(),
+                None => "no stall probe".into(),
+            };
+            format!(
+                "at {at:.3} s: {} missed (span {:.2} ms); {why}",
+                m.count,
+                (m.to_ns - m.from_ns.min(m.to_ns)) as f64 * 1e-6
+            )
+        })
+        .collect()
+}
+
 /// What a stall probe beside the run recorded.
 #[derive(Debug, Clone)]
 pub struct ProbeRecord {
@@ -181,18 +213,7 @@ pub struct ProbeRecord {
 
 impl ProbeRecord {
     fn describe(&self) -> String {
-        let worst = self.stalls.iter().map(|s| s.late_ns).max().unwrap_or(0);
-        format!(
-            "{} on CPUs {:?}: {} wake-ups ≥ 1 ms late, worst {:.1} ms",
-            if self.realtime {
-                "SCHED_FIFO 99"
-            } else {
-                "normal priority (real time not permitted: its stalls are the scheduler's too)"
-            },
-            self.cpus,
-            self.stalls.len(),
-            worst as f64 * 1e-6
-        )
+        gaitd_stallprobe::describe(self.realtime, &self.cpus, &self.stalls)
     }
 }
 
@@ -306,6 +327,7 @@ impl Summary {
             missed_own: attributed.map(|a| a.1),
             stall_probe: info.probe.as_ref().map(ProbeRecord::describe),
             planner_budget,
+            miss_lines: miss_lines(r, info.probe.as_ref()),
             stale_state_ticks: r.stale_state_ticks(),
             loop_allocations: r.loop_allocations(),
             plan_ticks: r.plan_ticks,
@@ -468,6 +490,14 @@ impl Summary {
         for (label, cells) in self.table_rows() {
             // The jitter label holds '|', which would end a markdown cell.
             let _ = writeln!(s, "| {} | {} |", label.replace('|', r"\|"), cells.join(" | "));
+        }
+        if !self.miss_lines.is_empty() {
+            s.push_str(
+                "\nMissed deadlines (a span runs from the previous tick's wake-up to the late command):\n\n",
+            );
+            for l in &self.miss_lines {
+                let _ = writeln!(s, "- {l}");
+            }
         }
         if !self.notes.is_empty() {
             s.push_str("\nNotes:\n\n");
@@ -659,8 +689,15 @@ pub(crate) mod tests {
         );
         assert!(s
             .text()
-            .contains("SCHED_FIFO 99 on CPUs [0, 1]: 1 wake-ups ≥ 1 ms late, worst 1.5 ms"));
+            .contains("SCHED_FIFO 99 on CPUs [0, 1]: 1 wake-ups ≥ 0.3 ms late, worst 1.5 ms"));
         assert_eq!(s.planner_budget.as_deref(), Some("H 4 N 1 M 16 Mπ 4 elites 4"));
+        assert_eq!(s.miss_lines.len(), 1);
+        assert!(
+            s.miss_lines[0].contains("1 missed") && s.miss_lines[0].contains("CPU 1 was 1.50 ms late"),
+            "{:?}",
+            s.miss_lines
+        );
+        assert!(s.markdown(false).contains("Missed deadlines"));
         let s = Summary::new(&r, &with(Vec::new()));
         assert_eq!((s.missed_during_stalls, s.missed_own), (Some(0), Some(1)));
         let s = Summary::new(&r, &info());

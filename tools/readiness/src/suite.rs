@@ -465,7 +465,7 @@ fn setup(cfg: Settings, interrupted: Arc<AtomicBool>) -> Result<Suite> {
     if cfg.learned() && cfg.weights.is_none() {
         cfg.weights = Some(random_weights(&cfg.out_dir, cfg.weights_kp)?);
     }
-    let probe = StallProbe::start(cfg.period_ns());
+    let probe = StallProbe::start();
     // Every port of the suite exists before the simulator and the daemon start: the daemon's
     // loop allocates when a peer port appears, and its allocation count must stay 0.
     let obs = Observer::start(&cfg.prefix, cfg.rt_priority.map(|p| p - 2))?;

@@ -1,16 +1,24 @@
 //! The machine's own stalls, measured beside the daemon: one thread pinned to each CPU,
-//! SCHED_FIFO 99 when permitted, waking on an absolute grid of the control period and
-//! recording every wake-up that came 1 ms or more late. A deadline the daemon missed while a
-//! probe on some CPU was held off too was lost to the machine (hypervisor, kernel), not to the
-//! loop: the probe does nothing but sleep. Used by the readiness suite and the profiler
-//! ([`attribute`] splits a run's misses).
+//! SCHED_FIFO 99 when permitted, waking every [`PERIOD_NS`] on an absolute grid and recording
+//! every wake-up [`THRESHOLD_NS`] or more late. The probe does nothing but sleep, so a late
+//! wake-up is time the machine (hypervisor, kernel) took from everything on that CPU: any stall
+//! of 0.55 ms or more is seen, and shorter ones down to 0.3 ms when they cover a wake-up. A
+//! deadline the daemon missed while a probe was held off too was lost to the machine, not to
+//! the loop. Used by the readiness suite and the profiler ([`attribute`] splits a run's misses).
+//!
+//! On this project's development VM, an idle FIFO 99 thread waking every 250 µs was held off
+//! 0.3 ms or more about twice a second per CPU, and 1 ms or more about once in ten seconds:
+//! the old probe (a wake-up per 3 ms control period, a 1 ms threshold) saw few of those.
+//! The price is 4000 short wake-ups a second per CPU, about 1 % of each.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
+/// The probes' period, ns.
+pub const PERIOD_NS: u64 = 250_000;
 /// Lateness recorded, ns.
-pub const THRESHOLD_NS: u64 = 1_000_000;
+pub const THRESHOLD_NS: u64 = 300_000;
 const PRIORITY: i32 = 99;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -53,7 +61,8 @@ fn allowed_cpus() -> Vec<usize> {
 }
 
 impl StallProbe {
-    pub fn start(period_ns: u64) -> StallProbe {
+    pub fn start() -> StallProbe {
+        let period_ns = PERIOD_NS;
         let stop = Arc::new(AtomicBool::new(false));
         let stalls = Arc::new(Mutex::new(Vec::new()));
         let cpus = allowed_cpus();
@@ -138,6 +147,22 @@ fn probe(
             next = now + period_ns - (now - next) % period_ns;
         }
     }
+}
+
+/// "SCHED_FIFO 99 on CPUs [0, 1]: 3 wake-ups ≥ 0.3 ms late, worst 9.4 ms".
+pub fn describe(realtime: bool, cpus: &[usize], stalls: &[Stall]) -> String {
+    let worst = stalls.iter().map(|s| s.late_ns).max().unwrap_or(0);
+    format!(
+        "{} on CPUs {cpus:?}: {} wake-ups ≥ {} ms late, worst {:.1} ms",
+        if realtime {
+            "SCHED_FIFO 99"
+        } else {
+            "normal priority (real time not permitted: its stalls are the scheduler's too)"
+        },
+        stalls.len(),
+        THRESHOLD_NS as f64 * 1e-6,
+        worst as f64 * 1e-6
+    )
 }
 
 /// A span in which the daemon missed `count` deadlines: from the wake-up of the tick before
@@ -255,7 +280,7 @@ mod tests {
 
     #[test]
     fn an_idle_probe_runs_and_stops() {
-        let mut p = StallProbe::start(1_000_000);
+        let mut p = StallProbe::start();
         std::thread::sleep(std::time::Duration::from_millis(50));
         p.stop();
         assert!(!p.cpus.is_empty());

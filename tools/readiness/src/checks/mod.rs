@@ -66,7 +66,7 @@ pub fn since_s(from_ns: u64) -> f64 {
     gaitd_ipc::monotonic_ns().saturating_sub(from_ns) as f64 * 1e-9
 }
 
-/// "SCHED_FIFO 99 on CPUs [0, 1]: 3 stalls ≥ 1 ms, worst 9.4 ms" over [from, to].
+/// What the stall probe saw over [from, to] (`gaitd_stallprobe::describe`).
 pub fn probe_summary(s: &Suite, from_ns: u64, to_ns: u64) -> String {
     let stalls: Vec<_> = s
         .probe
@@ -74,18 +74,7 @@ pub fn probe_summary(s: &Suite, from_ns: u64, to_ns: u64) -> String {
         .into_iter()
         .filter(|x| x.woke_ns >= from_ns && x.woke_ns <= to_ns)
         .collect();
-    let worst = stalls.iter().map(|x| x.late_ns).max().unwrap_or(0);
-    format!(
-        "{} on CPUs {:?}: {} wake-ups ≥ 1 ms late, worst {:.1} ms",
-        if s.probe.realtime {
-            "SCHED_FIFO 99"
-        } else {
-            "normal priority (not permitted real time)"
-        },
-        s.probe.cpus,
-        stalls.len(),
-        ms(worst)
-    )
+    stallprobe::describe(s.probe.realtime, &s.probe.cpus, &stalls)
 }
 
 /// Splits missed deadlines into those the machine's own stalls explain and the rest.
