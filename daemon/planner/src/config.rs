@@ -5,10 +5,13 @@ use serde::Deserialize;
 /// Longest horizon the fixed-size per-step buffers hold.
 pub const MAX_HORIZON: usize = 16;
 
-/// The share of the control period a calibrated plan's p99.9 may take (2.0 of 3.03 ms at
-/// 330 Hz): the rest of the tick is wake-up latency, the observation, the command and the
-/// deadline margin.
-pub const DEFAULT_CALIBRATION_SHARE: f32 = 0.66;
+/// The share of the control period a calibrated plan's p99.9 may take: 1.82 of 3.03 ms at
+/// 330 Hz. The loop cuts a plan still running about 2.1 ms after its tick started (its deadline
+/// is `plan_margin_us` before the tick's end, less the reserve of its last piece and the
+/// observation before it), so this keeps the p99.9 plan 0.3 ms clear of the cut. Measured in
+/// `make shadow-run` on the AMD EPYC: at 0.66 the chosen budget fell back on 0.10 % of 5
+/// minutes' ticks.
+pub const DEFAULT_CALIBRATION_SHARE: f32 = 0.6;
 
 /// The part of a config the calibration chooses: how much sampling a plan does. The horizon
 /// stays the profile's (it changes what the plan optimises, not only how well).

@@ -53,35 +53,6 @@ struct Cli {
     out: Option<PathBuf>,
 }
 
-/// "AMD EPYC (x86-64, AVX2 FMA)": the CPU model and the ISA the kernels can use, from
-/// /proc/cpuinfo (every result names the machine it came from).
-fn cpu_description() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |key: &str| {
-        info.lines()
-            .find(|l| l.starts_with(key))
-            .and_then(|l| l.split_once(':'))
-            .map(|(_, v)| v.trim().to_string())
-    };
-    let model = field("model name").unwrap_or_else(|| std::env::consts::ARCH.to_string());
-    let flags = field("flags").unwrap_or_default();
-    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
-    let isa: Vec<&str> = ["avx2", "fma", "avx512f"]
-        .into_iter()
-        .filter(|f| has(f))
-        .collect();
-    let cores = info.lines().filter(|l| l.starts_with("processor")).count();
-    format!(
-        "{model} ({}, {cores} CPUs, {})",
-        std::env::consts::ARCH,
-        if isa.is_empty() {
-            "no AVX2".to_string()
-        } else {
-            isa.join(" ").to_uppercase()
-        }
-    )
-}
-
 fn pin(core: usize) -> Result<()> {
     // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET writes inside it.
     unsafe {
@@ -137,7 +108,7 @@ fn main() -> Result<()> {
     let title = format!(
         "gaitd planner benchmark, one table, everything pinned to core {}\n\nCPU: {}\n",
         cli.core,
-        cpu_description()
+        gaitd_stallprobe::cpu_description()
     );
     println!("{title}\n{HEADER}");
     let _ = writeln!(out, "{title}\n{HEADER}");

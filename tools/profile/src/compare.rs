@@ -352,7 +352,7 @@ mod tests {
             Err(BaselineError::Version { .. })
         ));
         // The right header but missing fields.
-        let e = parse_baseline(r#"{"format":"gaitd-profile","version":1}"#).unwrap_err();
+        let e = parse_baseline(r#"{"format":"gaitd-profile","version":2}"#).unwrap_err();
         assert!(matches!(e, BaselineError::Malformed(_)), "{e}");
         let missing = load_baseline(Path::new("/nonexistent/profile.json")).unwrap_err();
         assert!(matches!(missing, BaselineError::Read(_)));

@@ -297,6 +297,8 @@ pub struct Recorder {
     pub restart_times_ns: Vec<u64>,
     /// Where each miss-counter increase happened (monotonic ns), for the stall probe.
     pub miss_spans: Vec<MissSpan>,
+    /// Each plan fallback's tick (wake-up to command), for the stall probe.
+    pub fallback_spans: Vec<MissSpan>,
     /// The planner budget the daemon last reported (`gaitd_schema::plan_budget`; zeros
     /// without a planner).
     pub plan_budget: [u32; 5],
@@ -332,6 +334,7 @@ impl Recorder {
             miss_times_ns: Vec::new(),
             restart_times_ns: Vec::new(),
             miss_spans: Vec::new(),
+            fallback_spans: Vec::new(),
             plan_budget: [0; 5],
             prev: None,
         }
@@ -442,6 +445,17 @@ impl Recorder {
         }
         if t.plan_fallback != 0 {
             self.plan_fallbacks += 1;
+            // From the deadline, not the wake-up: a tick woken late has less time to plan.
+            let woke = gaitd_stallprobe::woke_ns(t);
+            self.fallback_spans.push(MissSpan {
+                from_ns: if t.deadline_ns > 0 {
+                    t.deadline_ns.min(woke)
+                } else {
+                    woke
+                },
+                to_ns: gaitd_stallprobe::sent_ns(t),
+                count: 1,
+            });
         }
         let s2c = (t.state_seq != 0).then_some(t.state_to_cmd_ns);
         if let Some(v) = s2c {

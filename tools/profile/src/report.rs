@@ -11,7 +11,7 @@ use crate::record::{Metric, MetricId, Recorder, TIMELINE_MAX_ROWS};
 /// Names the file kind; `--compare` refuses anything else.
 pub const FORMAT: &str = "gaitd-profile";
 /// Bumped whenever a field changes meaning; `--compare` refuses other versions.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 /// Inferred and nominal rates further apart than this (relative) are reported.
 const RATE_MISMATCH: f64 = 0.01;
 
@@ -143,10 +143,15 @@ pub struct Summary {
     /// controller's own); none without a probe.
     pub missed_during_stalls: Option<u64>,
     pub missed_own: Option<u64>,
+    /// Plan fallbacks on ticks that overlapped a stall the probe saw, and the rest.
+    pub fallbacks_during_stalls: Option<u64>,
+    pub fallbacks_own: Option<u64>,
     /// What the stall probe ran as and saw ("SCHED_FIFO 99 on CPUs [0, 1]: …").
     pub stall_probe: Option<String>,
     /// The planner budget the daemon reported ("H 4 N 1 M 16 Mπ 4 elites 4").
     pub planner_budget: Option<String>,
+    /// The CPU the run happened on (`gaitd_stallprobe::cpu_description`).
+    pub cpu: String,
     /// One line per miss-counter increase (the first [`MAX_MISS_LINES`]): when, how many, and
     /// what the stall probe saw then.
     pub miss_lines: Vec<String>,
@@ -292,6 +297,10 @@ impl Summary {
             let unplaced = r.missed_deadlines().saturating_sub(machine + own);
             (machine, own + unplaced)
         });
+        let fallbacks = info
+            .probe
+            .as_ref()
+            .map(|p| gaitd_stallprobe::attribute(&r.fallback_spans, &p.stalls));
         let b = r.plan_budget;
         let planner_budget = (b != [0; 5]).then(|| {
             use gaitd_schema::plan_budget as pb;
@@ -325,8 +334,11 @@ impl Summary {
             miss_rate: r.miss_rate(),
             missed_during_stalls: attributed.map(|a| a.0),
             missed_own: attributed.map(|a| a.1),
+            fallbacks_during_stalls: fallbacks.map(|a| a.0),
+            fallbacks_own: fallbacks.map(|a| a.1),
             stall_probe: info.probe.as_ref().map(ProbeRecord::describe),
             planner_budget,
+            cpu: gaitd_stallprobe::cpu_description(),
             miss_lines: miss_lines(r, info.probe.as_ref()),
             stale_state_ticks: r.stale_state_ticks(),
             loop_allocations: r.loop_allocations(),
@@ -380,9 +392,13 @@ impl Summary {
             (Some(m), Some(o)) => format!(": {m} during machine stalls, {o} the controller's own"),
             _ => String::new(),
         };
+        let fallback_split = match (self.fallbacks_during_stalls, self.fallbacks_own) {
+            (Some(m), Some(o)) => format!(": {m} during machine stalls, {o} the controller's own"),
+            _ => String::new(),
+        };
         format!(
             "deadline misses {} ({:.4} % of ticks){split}; stale-state ticks {}; loop heap operations {}; \
-             plan fallbacks {} of {} planned ticks ({:.3} %)",
+             plan fallbacks {} of {} planned ticks ({:.3} %){fallback_split}",
             self.missed_deadlines,
             100.0 * self.miss_rate,
             self.stale_state_ticks,
@@ -395,9 +411,10 @@ impl Summary {
 
     fn probe_line(&self) -> String {
         format!(
-            "stall probe: {}; planner budget: {}",
+            "stall probe: {}; planner budget: {}; CPU: {}",
             self.stall_probe.as_deref().unwrap_or("not run"),
-            self.planner_budget.as_deref().unwrap_or("none")
+            self.planner_budget.as_deref().unwrap_or("none"),
+            self.cpu
         )
     }
 
@@ -703,6 +720,41 @@ pub(crate) mod tests {
         let s = Summary::new(&r, &info());
         assert_eq!((s.missed_during_stalls, s.stall_probe.as_deref()), (None, None));
         assert!(s.text().contains("stall probe: not run"));
+    }
+
+    #[test]
+    fn the_stall_probe_splits_the_fallbacks() {
+        let mut r = recorded();
+        for (k, seq) in [(200, 201), (201, 202)] {
+            let mut t = tel(7, seq, k, 1);
+            t.plan_ns = 2_000_000;
+            t.plan_fallback = 1;
+            r.on_telemetry(&t, t.header.stamp_ns + 4_000);
+        }
+        // A stall that made tick 200 wake 40 µs late (it ended at the wake-up), none in 201.
+        let woke_200 = 1_000_000_000 + 200 * crate::record::tests::P + 40_000;
+        let stall = gaitd_stallprobe::Stall {
+            cpu: 1,
+            woke_ns: woke_200 - 1_000,
+            late_ns: 30_000,
+        };
+        let info = RunInfo {
+            probe: Some(ProbeRecord {
+                realtime: true,
+                cpus: vec![1],
+                stalls: vec![stall],
+            }),
+            ..info()
+        };
+        let s = Summary::new(&r, &info);
+        assert_eq!(s.plan_fallbacks, 2);
+        assert_eq!((s.fallbacks_during_stalls, s.fallbacks_own), (Some(1), Some(1)));
+        assert!(
+            s.text()
+                .contains("(0.990 %): 1 during machine stalls, 1 the controller's own"),
+            "{}",
+            s.text()
+        );
     }
 
     #[test]

@@ -124,15 +124,7 @@ pub struct Machine {
 impl Machine {
     pub fn probe() -> Machine {
         let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-        let cpu_model = std::fs::read_to_string("/proc/cpuinfo")
-            .ok()
-            .and_then(|t| {
-                t.lines()
-                    .find(|l| l.starts_with("model name"))
-                    .and_then(|l| l.split(':').nth(1))
-                    .map(|s| s.trim().to_string())
-            })
-            .unwrap_or_else(|| "unknown".into());
+        let cpu_model = gaitd_stallprobe::cpu_description();
         let load_average_at_start = std::fs::read_to_string("/proc/loadavg")
             .map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
             .unwrap_or_else(|_| "unknown".into());

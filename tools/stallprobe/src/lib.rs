@@ -10,6 +10,8 @@
 //! 0.3 ms or more about twice a second per CPU, and 1 ms or more about once in ten seconds:
 //! the old probe (a wake-up per 3 ms control period, a 1 ms threshold) saw few of those.
 //! The price is 4000 short wake-ups a second per CPU, about 1 % of each.
+//!
+//! [`cpu_description`] names the CPU a measurement ran on (every result names its machine).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -147,6 +149,35 @@ fn probe(
             next = now + period_ns - (now - next) % period_ns;
         }
     }
+}
+
+/// "AMD EPYC (x86_64, 2 CPUs, AVX2 FMA)": the CPU model and the ISA the planner's kernels can
+/// use, from /proc/cpuinfo.
+pub fn cpu_description() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.starts_with(key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let model = field("model name").unwrap_or_else(|| "unknown CPU".to_string());
+    let flags = field("flags").unwrap_or_default();
+    let isa: Vec<String> = ["avx2", "fma", "avx512f"]
+        .into_iter()
+        .filter(|f| flags.split_whitespace().any(|x| x == *f))
+        .map(str::to_uppercase)
+        .collect();
+    let cpus = info.lines().filter(|l| l.starts_with("processor")).count();
+    format!(
+        "{model} ({}, {cpus} CPUs, {})",
+        std::env::consts::ARCH,
+        if isa.is_empty() {
+            "no AVX2".to_string()
+        } else {
+            isa.join(" ")
+        }
+    )
 }
 
 /// "SCHED_FIFO 99 on CPUs [0, 1]: 3 wake-ups ≥ 0.3 ms late, worst 9.4 ms".
