@@ -67,6 +67,18 @@ pub fn rate_stats(w: &[Telemetry]) -> Option<RateStats> {
     })
 }
 
+/// The control deadlines from the window's first tick to its last: ticks run plus deadlines
+/// skipped. A tick that finished late but skipped nothing counts as a missed deadline too, so
+/// ticks + missed would count it twice.
+pub fn deadline_slots(w: &[Telemetry], period_ns: u64) -> u64 {
+    match (w.first(), w.last()) {
+        (Some(a), Some(b)) if period_ns > 0 => {
+            (b.deadline_ns.saturating_sub(a.deadline_ns) + period_ns / 2) / period_ns
+        }
+        _ => 0,
+    }
+}
+
 /// Why a deadline was missed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MissCause {
@@ -339,6 +351,25 @@ pub(crate) mod tests {
         assert_eq!(r.max_period_ms, 9.0);
         assert!((r.compute_p99_us - 6.0).abs() < 1e-9);
         assert!(rate_stats(&w[..1]).is_none());
+    }
+
+    #[test]
+    fn deadline_slots_count_skips_once_and_late_ticks_not_at_all() {
+        let seqs: Vec<u64> = (1..=6).collect();
+        let mut w = ticks(&seqs, &[S; 6]);
+        // Tick 102 sent late (a miss, nothing skipped); tick 104 woke after 2 skipped deadlines.
+        for t in &mut w[2..] {
+            t.missed_deadlines = 1;
+        }
+        for t in &mut w[4..] {
+            t.deadline_ns += 2 * PERIOD;
+            t.missed_deadlines = 3;
+        }
+        let st = rate_stats(&w).unwrap();
+        assert_eq!((st.ticks, st.missed), (5, 3));
+        assert_eq!(deadline_slots(&w, PERIOD), 7);
+        assert_eq!(deadline_slots(&w[..1], PERIOD), 0);
+        assert_eq!(deadline_slots(&w, 0), 0);
     }
 
     #[test]

@@ -11,7 +11,7 @@ pub mod sustained;
 
 use gaitd_schema::Telemetry;
 
-use crate::analysis::{describe_misses, misses, Miss, RateStats};
+use crate::analysis::{deadline_slots, describe_misses, misses, Miss, RateStats};
 use crate::cli::Check;
 use crate::report::{CheckResult, Verdict};
 use crate::suite::{DaemonExit, Suite};
@@ -47,7 +47,9 @@ pub fn alive(s: &Suite, w: &[Telemetry], st: &RateStats, r: &mut CheckResult) ->
         return false;
     }
     let (machine, _, _) = attribute(s, &misses(w, s.cfg.period_ns()));
-    let hz = (st.ticks + machine) as f64 / st.span_s;
+    // A late tick that skipped nothing is a miss too: never count more than the deadlines.
+    let slots = deadline_slots(w, s.cfg.period_ns());
+    let hz = (st.ticks + machine).min(slots) as f64 / st.span_s;
     let ok = (hz / s.cfg.rate_hz - 1.0).abs() <= ALIVE_TOL;
     if ok {
         r.note(format!(

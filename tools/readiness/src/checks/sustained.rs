@@ -8,7 +8,7 @@ use anyhow::Result;
 use gaitd_schema::{controller_state as cs, operator_mode, Telemetry};
 
 use super::{attribute, counted_misses, probe_summary, RATE_TOL};
-use crate::analysis::{misses, percentile, rate_stats, state_counts, RateStats};
+use crate::analysis::{deadline_slots, misses, percentile, rate_stats, state_counts, RateStats};
 use crate::cli::Check;
 use crate::observer::Phase;
 use crate::report::{CheckResult, Verdict};
@@ -85,9 +85,9 @@ pub fn run(s: &mut Suite) -> Result<(CheckResult, CheckResult)> {
                     st.missed
                 ));
             }
-            // The timer itself: ticks plus skipped deadlines over the window (the misses are
-            // judged above).
-            let timer_hz = (st.ticks + st.missed) as f64 / st.span_s.max(1e-9);
+            // The timer itself: the deadlines it passed over the window, run or skipped (the
+            // misses are judged above).
+            let timer_hz = deadline_slots(&all, s.cfg.period_ns()) as f64 / st.span_s.max(1e-9);
             if (timer_hz / s.cfg.rate_hz - 1.0).abs() > RATE_TOL {
                 fails.push(format!("timer at {timer_hz:.2} Hz"));
             }
