@@ -116,6 +116,8 @@ fn mppi_mode_drives_the_robot_on_walk_and_stays_allocation_free() {
 
 #[test]
 fn calibrate_prints_the_whole_ladder_and_the_chosen_budget() {
+    // Alone: its timing, and the real-time tests it would slow down.
+    let _serial = gaitd_e2e::exclusive();
     let dir = Scratch::new("calibrate");
     let w = weights_in(&dir);
     let o = Proc::spawn("gaitd", &["--calibrate", "--weights", &w]).wait(Duration::from_secs(60));

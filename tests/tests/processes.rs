@@ -100,6 +100,8 @@ fn the_daemon_stands_the_robot_up_in_real_time() {
 
 #[test]
 fn the_simulator_loads_a_foreign_go1_model_with_model_flag() {
+    // Alone: compiling the model takes a core from the real-time tests.
+    let _serial = gaitd_e2e::exclusive();
     let dir = Scratch::new("model");
     let path = dir.path("minimal_go1.xml");
     std::fs::write(&path, minimal_go1_mjcf()).unwrap();

@@ -52,6 +52,10 @@ pub struct LimitsTally {
     pub servo: u64,
     /// Servo commands whose answered state was found (the torque rule applied).
     pub servo_matched: u64,
+    /// Servo commands whose state the observer never read, though its sequence number lies
+    /// between states it did read: the 1-deep queue overwrote it while the observer was held
+    /// off (a machine stall), so it existed but cannot be checked.
+    pub servo_unseen: u64,
     pub violating: u64,
     /// Commands with a joint at ≥ 99 % of its torque limit (the clamp at work).
     pub at_limit: u64,
@@ -62,13 +66,15 @@ pub struct LimitsTally {
 }
 
 impl LimitsTally {
-    fn add(&mut self, cmd: &LowCmd, state: Option<&LowState>) {
+    fn add(&mut self, cmd: &LowCmd, state: Option<&LowState>, unseen: bool) {
         let r = check_command(cmd, state);
         self.checked += 1;
         if r.servo_joints > 0 {
             self.servo += 1;
             if state.is_some() {
                 self.servo_matched += 1;
+            } else if unseen {
+                self.servo_unseen += 1;
             }
         }
         let worst = r
@@ -181,6 +187,17 @@ impl StateBook {
         self.ring[(seq as usize) % RING]
             .as_ref()
             .filter(|s| s.header.seq == seq && s.header.session == cur.session)
+    }
+
+    /// A state of the current session the observer skipped: `seq` lies between its first
+    /// and last states, within the ring, and was never recorded.
+    pub fn skipped(&self, seq: u64) -> bool {
+        self.sessions.last().is_some_and(|cur| {
+            seq > cur.first_seq
+                && seq < cur.last_seq
+                && seq + RING as u64 > cur.last_seq
+                && self.get(seq).is_none()
+        })
     }
 
     pub fn latest(&self) -> Option<&LowState> {
@@ -459,9 +476,10 @@ fn observe(
             if state.is_some() || c.state_seq == 0 || waited || stop.load(Ordering::Relaxed) {
                 // A command cannot answer a state published after it.
                 let state = state.filter(|s| s.header.stamp_ns <= c.header.stamp_ns);
-                sh.limits.add(&c, state.as_ref());
+                let unseen = state.is_none() && sh.states.skipped(c.state_seq);
+                sh.limits.add(&c, state.as_ref(), unseen);
                 if phase == Phase::Walk {
-                    sh.limits_walk.add(&c, state.as_ref());
+                    sh.limits_walk.add(&c, state.as_ref(), unseen);
                 }
             } else {
                 keep.push_back((c, phase));
@@ -472,9 +490,10 @@ fn observe(
     // Whatever is still pending is judged without its state.
     let mut sh = lock(shared);
     for (c, phase) in pending {
-        sh.limits.add(&c, None);
+        let unseen = sh.states.skipped(c.state_seq);
+        sh.limits.add(&c, None, unseen);
         if phase == Phase::Walk {
-            sh.limits_walk.add(&c, None);
+            sh.limits_walk.add(&c, None, unseen);
         }
     }
     Ok(())
@@ -530,6 +549,20 @@ mod tests {
     }
 
     #[test]
+    fn a_state_between_two_read_ones_was_skipped_by_the_observer() {
+        let mut b = StateBook::default();
+        assert!(!b.skipped(2));
+        for seq in [1, 2, 5, 6] {
+            b.insert(&state(1, seq));
+        }
+        assert!(b.skipped(3) && b.skipped(4));
+        // Read ones, the ends and beyond them were not skipped.
+        for seq in [0, 1, 2, 6, 7, 100] {
+            assert!(!b.skipped(seq), "{seq}");
+        }
+    }
+
+    #[test]
     fn the_tally_counts_matched_servo_commands_and_examples() {
         let s = state(1, 3);
         let mut c = LowCmd::empty(9);
@@ -537,11 +570,13 @@ mod tests {
         c.q_des = s.q;
         c.kp = [80.0; 12];
         let mut t = LimitsTally::default();
-        t.add(&c, Some(&s));
-        t.add(&c, None);
+        t.add(&c, Some(&s), false);
+        t.add(&c, None, false);
+        t.add(&c, None, true);
         c.q_des[0] = 0.5; // 40 N·m on a hip
-        t.add(&c, Some(&s));
-        assert_eq!((t.checked, t.servo, t.servo_matched, t.violating), (3, 3, 2, 1));
+        t.add(&c, Some(&s), false);
+        assert_eq!((t.checked, t.servo, t.servo_matched, t.violating), (4, 4, 2, 1));
+        assert_eq!(t.servo_unseen, 1);
         assert_eq!(t.examples.len(), 1);
         assert!((t.worst_servo_ratio - 40.0 / 23.7).abs() < 1e-4);
     }

@@ -181,8 +181,12 @@ fn limits_verdict(s: &Suite) -> CheckResult {
         .iter()
         .map(|x| x.2.saturating_sub(x.1).saturating_add(1))
         .fold(0, u64::saturating_add);
-    let matched_share = if all.servo > 0 {
-        all.servo_matched as f64 / all.servo as f64
+    // With --excuse-stalls, commands answering a state the observer skipped (it existed: its
+    // neighbours were read) leave the denominator; every other unmatched one still counts.
+    let excused = if s.cfg.excuse_stalls { all.servo_unseen } else { 0 };
+    let judged = all.servo.saturating_sub(excused);
+    let matched_share = if judged > 0 {
+        all.servo_matched as f64 / judged as f64
     } else {
         0.0
     };
@@ -196,6 +200,11 @@ fn limits_verdict(s: &Suite) -> CheckResult {
     r.measure(
         "servo commands matched to their state",
         all.servo_matched as f64,
+        "",
+    );
+    r.measure(
+        "servo commands whose state the observer skipped",
+        all.servo_unseen as f64,
         "",
     );
     r.measure("commands violating a limit", all.violating as f64, "");
@@ -249,6 +258,12 @@ fn limits_verdict(s: &Suite) -> CheckResult {
             "{} commands outside the limits, first: {}",
             all.violating,
             all.examples.first().map_or("", |e| e.as_str())
+        ));
+    }
+    if excused > 0 {
+        r.note(format!(
+            "excused: {excused} servo commands answered states the observer skipped (held off \
+             by the machine); the matched share is of the other {judged}"
         ));
     }
     if all.servo > 0 && matched_share < 0.95 {
