@@ -140,8 +140,9 @@ pub struct Cli {
     #[arg(long, default_value_t = 0)]
     pub allow_missed: u64,
     /// Do not count a missed deadline that coincides with a stall of the machine itself (a
-    /// SCHED_FIFO 99 probe thread per CPU woke 1 ms or more late in the same span). Without
-    /// it every miss counts; the report attributes them either way.
+    /// SCHED_FIFO 99 probe thread per CPU woke 0.3 ms or more late in the same span), nor a
+    /// servo command whose state the observer skipped. Without it every miss counts; the
+    /// report attributes them either way.
     #[arg(long)]
     pub excuse_stalls: bool,
     /// Pin each gaitd to these CPUs (comma-separated list, like `taskset -c`).
