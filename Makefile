@@ -1,11 +1,12 @@
 # The two commands: `make demo` (fetch MuJoCo if needed, build, run the simulator and the daemon
-# in real time for 10 s, print a summary) and `make test` (everything the tests need, then the
+# in real time for 20 s: stand up, then WALK with the trained weights in mppi mode on a speed
+# ramp 0 -> 1.5 m/s, print per second and a summary) and `make test` (everything the tests need, then the
 # whole suite, formatting and lints).
 
 CARGO ?= cargo
 MUJOCO_LIB := third_party/mujoco/lib/libmujoco.so
 
-.PHONY: all setup build demo test lint clean-ipc expert-eval bench shadow-run profile readiness fuzz
+.PHONY: all setup build demo test lint clean-ipc expert-eval bench shadow-run profile readiness fuzz train
 
 all: build
 
@@ -18,7 +19,7 @@ build: setup
 	$(CARGO) build --release --workspace --bins
 
 demo: build
-	target/release/gaitd-demo --duration 10
+	target/release/gaitd-demo
 
 test: setup
 	$(CARGO) fmt --all --check
@@ -78,3 +79,11 @@ readiness: setup
 	$(CARGO) build --release -p gaitd -p gaitd-sim -p gaitd-weights -p gaitd-readiness
 	target/release/gaitd-readiness --out target/readiness --excuse-stalls \
 	    $$(chrt -f 80 true 2>/dev/null && echo --rt-priority 80 --daemon-cpu 1 --sim-cpu 0)
+
+# Trains the dreamer from scratch (collect, behaviour cloning, DAgger, dynamics, reward, value,
+# export, report) into a new directory, TRAIN_OUT (default target/train/run-<unix time>); it
+# never touches the committed weights/trained. See tools/train/README.md.
+TRAIN_OUT ?= target/train/run-$(shell date +%s)
+train: setup
+	$(CARGO) build --release -p gaitd-train -p gaitd -p gaitd-sim
+	target/release/gaitd-train run --preset full --out $(TRAIN_OUT)

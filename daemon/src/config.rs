@@ -1,6 +1,7 @@
 //! Daemon configuration (TOML). Every field has a default; unknown fields and bad values are
 //! errors at start-up, never surprises in the loop.
 
+use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 
 use gaitd_planner::PlannerSection;
@@ -73,7 +74,7 @@ pub struct Config {
     pub stand: StandConfig,
     pub mode: Mode,
     /// Directory of dreamer weights (manifest.toml + safetensors); needed by every mode but
-    /// `stand`.
+    /// `stand`. Unset: the trained weights (see [`default_weights_candidates`]).
     pub weights: Option<PathBuf>,
     /// A plan must finish this long before the tick's deadline, µs (time to publish).
     pub plan_margin_us: u32,
@@ -145,6 +146,52 @@ pub enum ConfigError {
         value: String,
         why: &'static str,
     },
+    #[error(
+        "config: modes policy, mppi and shadow need a weights directory; none was named \
+         (weights = \"DIR\" in the config, or --weights DIR) and no default exists: tried {}",
+        tried.join(", ")
+    )]
+    NoWeights { tried: Vec<String> },
+}
+
+/// Names the weights directory when neither the config nor `--weights` does.
+pub const WEIGHTS_ENV: &str = "GAITD_WEIGHTS";
+/// The committed trained weights, relative to the workspace root.
+pub const TRAINED_WEIGHTS: &str = "weights/trained";
+
+/// Where the default weights are looked for, in order, each with how to name it in an error:
+/// `$GAITD_WEIGHTS` alone when it is set and not empty (an explicit choice is never replaced
+/// by another directory); otherwise `weights/trained` under the current directory, then
+/// under the workspace this binary was built from (so `target/*/gaitd` finds them from
+/// anywhere on the machine that built it).
+pub fn default_weights_candidates(env: Option<&OsStr>) -> Vec<(PathBuf, String)> {
+    if let Some(dir) = env.filter(|v| !v.is_empty()) {
+        let dir = PathBuf::from(dir);
+        let how = format!("${WEIGHTS_ENV} = {}", dir.display());
+        return vec![(dir, how)];
+    }
+    let built = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map_or_else(|| PathBuf::from(TRAINED_WEIGHTS), |ws| ws.join(TRAINED_WEIGHTS));
+    let how = format!("{} (the workspace gaitd was built in)", built.display());
+    vec![
+        (
+            PathBuf::from(TRAINED_WEIGHTS),
+            format!("{TRAINED_WEIGHTS} (under the current directory)"),
+        ),
+        (built, how),
+    ]
+}
+
+/// The first candidate that is a directory.
+pub fn find_default_weights(candidates: &[(PathBuf, String)]) -> Result<PathBuf, ConfigError> {
+    candidates
+        .iter()
+        .find(|(dir, _)| dir.is_dir())
+        .map(|(dir, _)| dir.clone())
+        .ok_or_else(|| ConfigError::NoWeights {
+            tried: candidates.iter().map(|(_, how)| how.clone()).collect(),
+        })
 }
 
 impl Config {
@@ -160,6 +207,16 @@ impl Config {
             },
             other => other,
         })
+    }
+
+    /// Fills `weights` with the default (see [`default_weights_candidates`]; `env` is
+    /// `$GAITD_WEIGHTS`) when the mode needs weights and none is named. Returns whether it did.
+    pub fn resolve_default_weights(&mut self, env: Option<&OsStr>) -> Result<bool, ConfigError> {
+        if !self.mode.needs_weights() || self.weights.is_some() {
+            return Ok(false);
+        }
+        self.weights = Some(find_default_weights(&default_weights_candidates(env))?);
+        Ok(true)
     }
 
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
@@ -248,12 +305,6 @@ impl Config {
             "must be in [0, kp]",
         )?;
         check(
-            !self.mode.needs_weights() || self.weights.is_some(),
-            "weights",
-            "(none)",
-            "modes policy, mppi and shadow need a weights directory (weights = \"DIR\" or --weights)",
-        )?;
-        check(
             (self.plan_margin_us as u64) * 1000 < self.period_ns(),
             "plan_margin_us",
             self.plan_margin_us,
@@ -332,8 +383,6 @@ mod tests {
         assert!(e.contains("stand.height_m"), "{e}");
         let e = Config::from_toml("clocking = \"fast\"").unwrap_err().to_string();
         assert!(e.contains("clocking") || e.contains("fast"), "{e}");
-        let e = Config::from_toml("mode = \"mppi\"").unwrap_err().to_string();
-        assert!(e.contains("weights"), "{e}");
         let e = Config::from_toml("mode = \"walk\"").unwrap_err().to_string();
         assert!(e.contains("walk"), "{e}");
         let e = Config::from_toml("[planner]\nsamples = 0")
@@ -371,6 +420,62 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("deadline"), "{e}");
+    }
+
+    #[test]
+    fn a_learned_mode_without_weights_is_valid_and_gets_the_default() {
+        // The default is resolved at start-up, not by the config check.
+        let mut c = Config::from_toml("mode = \"mppi\"").unwrap();
+        assert!(c.weights.is_none());
+
+        let scratch = std::env::temp_dir().join(format!("gaitd-config-weights-{}", std::process::id()));
+        std::fs::create_dir_all(&scratch).unwrap();
+        assert!(c.resolve_default_weights(Some(scratch.as_os_str())).unwrap());
+        assert_eq!(c.weights.as_deref(), Some(scratch.as_path()));
+
+        // A named directory is kept, and stand needs none.
+        let named = PathBuf::from("elsewhere");
+        c.weights = Some(named.clone());
+        assert!(!c.resolve_default_weights(Some(scratch.as_os_str())).unwrap());
+        assert_eq!(c.weights, Some(named));
+        let mut stand = Config::default();
+        assert!(!stand.resolve_default_weights(None).unwrap());
+        assert!(stand.weights.is_none());
+
+        // $GAITD_WEIGHTS is the only candidate when set: a missing one is an error naming it.
+        let missing = scratch.join("missing");
+        let mut c = Config::from_toml("mode = \"shadow\"").unwrap();
+        let e = c
+            .resolve_default_weights(Some(missing.as_os_str()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("need a weights directory")
+                && e.contains("--weights DIR")
+                && e.contains(&format!("$GAITD_WEIGHTS = {}", missing.display())),
+            "{e}"
+        );
+        assert!(!e.contains(TRAINED_WEIGHTS), "{e}");
+        std::fs::remove_dir_all(&scratch).unwrap();
+
+        // Unset (or empty): the current directory's weights/trained, then the workspace's.
+        for env in [None, Some(OsStr::new(""))] {
+            let cands = default_weights_candidates(env);
+            assert_eq!(cands.len(), 2);
+            assert_eq!(cands[0].0, Path::new(TRAINED_WEIGHTS));
+            assert!(cands[1].0.is_absolute() && cands[1].0.ends_with(TRAINED_WEIGHTS));
+            assert!(cands[1]
+                .0
+                .parent()
+                .unwrap()
+                .parent()
+                .unwrap()
+                .join("daemon")
+                .is_dir());
+        }
+        let nowhere = [(PathBuf::from("no/such/dir"), "no/such/dir (test)".to_string())];
+        let e = find_default_weights(&nowhere).unwrap_err().to_string();
+        assert!(e.contains("tried no/such/dir (test)"), "{e}");
     }
 
     #[test]

@@ -213,6 +213,24 @@ impl Learned {
         self.freq_hz
     }
 
+    /// The last observation `observe` built (raw, `gaitd_weights::obs` layout): what the
+    /// planner and the policy saw this tick, so a test can compare it with a frame built from
+    /// recorded data.
+    pub fn frame(&self) -> &[f32; OBS_DIM] {
+        &self.obs
+    }
+
+    /// The gait clock's global phase in [0, 1) (advanced by `observe` before it builds the frame).
+    pub fn clock(&self) -> f32 {
+        self.clock
+    }
+
+    /// Sets the gait clock's phase (wrapped to [0, 1)); the next `observe` advances it one tick
+    /// first. For replay and tests only: in the loop the clock only runs.
+    pub fn set_clock(&mut self, phase: f32) {
+        self.clock = obs::wrap01(phase);
+    }
+
     /// Builds this tick's observation and appends it to the history. The operator may fix
     /// the gait (always obeyed in `policy` mode, the plan's starting gait in `mppi`).
     pub fn observe(&mut self, state: &LowState, op: &OperatorCmd) {
@@ -371,6 +389,38 @@ mod tests {
     }
 
     #[test]
+    fn the_frame_is_the_observation_of_the_state_the_command_and_the_clock() {
+        let mut l = learned(Mode::Policy);
+        l.set_clock(1.25);
+        assert_eq!(l.clock(), 0.25);
+        let mut op = OperatorCmd::empty(1);
+        op.vx = 0.4;
+        let state = standing();
+        l.observe(&state, &op);
+        let phase = obs::wrap01(0.25 + 3.0 / 330.0);
+        assert!((l.clock() - phase).abs() < 1e-6, "{}", l.clock());
+        let mut want = [0.0; OBS_DIM];
+        obs::build(
+            &mut want,
+            &ObsInputs {
+                q: &state.q,
+                dq: &state.dq,
+                imu_quat: state.imu_quat,
+                gyro: state.imu_gyro,
+                command: [0.4, 0.0, 0.0],
+                gait: [0.5, 0.0, 0.0],
+                gait_freq_hz: 3.0,
+                gait_duty: 0.5,
+                clock_phase: l.clock(),
+                q_nominal: &l.q_nominal,
+                action: &[0.0; ACTION_DIM],
+                last_action: &[0.0; ACTION_DIM],
+            },
+        );
+        assert_eq!(l.frame(), &want);
+    }
+
+    #[test]
     fn weights_for_another_rate_are_refused() {
         let cfg = Config {
             rate_hz: 200.0,
@@ -380,5 +430,16 @@ mod tests {
             .err()
             .unwrap();
         assert!(e.to_string().contains("rate_hz"), "{e}");
+    }
+
+    #[test]
+    fn weights_for_another_gamma_are_refused_naming_both() {
+        let mut d = gaitd_weights::random(1, &[8]).unwrap();
+        d.manifest.reward.gamma = 0.9;
+        let e = Learned::new(&Config::default(), &d).err().unwrap().to_string();
+        assert!(
+            e.contains("planner.gamma is 0.99") && e.contains("gamma 0.9 "),
+            "{e}"
+        );
     }
 }

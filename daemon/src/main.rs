@@ -59,7 +59,10 @@ struct Cli {
     /// Override the config's mode: stand, policy, mppi or shadow.
     #[arg(long, value_parser = ["stand", "policy", "mppi", "shadow"])]
     mode: Option<String>,
-    /// Override the config's weights directory.
+    /// Weights directory, overriding the config's. Modes policy, mppi and shadow default to
+    /// the trained weights when neither names one: $GAITD_WEIGHTS if set (and only it), else
+    /// weights/trained under the current directory, else weights/trained in the workspace
+    /// gaitd was built from.
     #[arg(long)]
     weights: Option<PathBuf>,
     /// Override the config's planner profile (paper or realtime).
@@ -124,6 +127,21 @@ fn main() -> ExitCode {
     if let Err(e) = cfg.validate() {
         tracing::error!("{e}");
         return ExitCode::from(2);
+    }
+    let env_weights = std::env::var_os(gaitd::config::WEIGHTS_ENV);
+    match cfg.resolve_default_weights(env_weights.as_deref()) {
+        Ok(true) => {
+            let dir = cfg.weights.as_deref().unwrap_or(std::path::Path::new("?"));
+            tracing::info!(
+                "weights: {} (the default: no --weights or weights = \"DIR\")",
+                dir.display()
+            );
+        }
+        Ok(false) => {}
+        Err(e) => {
+            tracing::error!("{e}");
+            return ExitCode::from(2);
+        }
     }
     let learned = match (&cfg.weights, cfg.mode.needs_weights()) {
         (Some(dir), true) => {

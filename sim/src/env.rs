@@ -90,7 +90,8 @@ impl Go1Env {
     /// Creates the environment and resets it.
     pub fn new(model: Arc<Go1Model>, cfg: EnvConfig) -> Self {
         let data = MjData::new(model.mj_arc().clone());
-        let motors = Motors::new(Motors::delay_for(cfg.latency_s, model.physics_dt()));
+        let motors = Motors::new(Motors::delay_for(cfg.latency_s, model.physics_dt()))
+            .with_strength(model.params().motor_strength);
         let mut env = Go1Env {
             model,
             data,
@@ -279,6 +280,15 @@ impl Go1Env {
         }
         self.push_force = force_world;
         self.push_substeps_left = ((duration_s / self.physics_dt()).round() as u64).max(1);
+    }
+
+    /// The push force the next substep applies (world frame, N; zero when none is left).
+    pub fn push_force(&self) -> [f64; 3] {
+        if self.push_substeps_left > 0 {
+            self.push_force
+        } else {
+            [0.0; 3]
+        }
     }
 
     pub fn substeps(&self) -> u32 {

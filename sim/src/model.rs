@@ -33,6 +33,20 @@ pub const FOOT_NAMES: [&str; NUM_LEGS] = ["FR", "FL", "RR", "RL"];
 /// Name of the ground geom; without it the first plane on the world body is used.
 pub const FLOOR_NAME: &str = "floor";
 
+/// Joint constants of the built-in MJCF (`models/go1.xml`, its default class): what a
+/// controller can know as nominal. A test checks them against the compiled model.
+pub const BUILTIN_JOINT_DAMPING: f64 = 1.0;
+pub const BUILTIN_JOINT_FRICTIONLOSS: f64 = 0.2;
+pub const BUILTIN_JOINT_ARMATURE: f64 = 0.01;
+
+/// Accepted ranges of the robot parameters (beyond them a value is a mistake, not an
+/// experiment): joint damping N·m·s/rad, friction loss N·m, armature kg·m², and the scales.
+pub const JOINT_DAMPING_RANGE: (f64, f64) = (0.0, 10.0);
+pub const JOINT_FRICTIONLOSS_RANGE: (f64, f64) = (0.0, 5.0);
+pub const JOINT_ARMATURE_RANGE: (f64, f64) = (0.0, 1.0);
+pub const MASS_SCALE_RANGE: (f64, f64) = (0.5, 2.0);
+pub const MOTOR_STRENGTH_RANGE: (f64, f64) = (0.5, 1.5);
+
 /// Physics settings applied to a model at load time.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PhysicsParams {
@@ -44,6 +58,19 @@ pub struct PhysicsParams {
     pub ground_friction: f64,
     /// Extra mass at the trunk origin, kg.
     pub payload_kg: f64,
+    /// Viscous damping of the 12 leg joints, N·m·s/rad; None keeps the MJCF's (built-in: 1).
+    pub joint_damping: Option<f64>,
+    /// Dry friction (MuJoCo frictionloss) of the 12 leg joints, N·m; None keeps the MJCF's
+    /// (built-in: 0.2).
+    pub joint_frictionloss: Option<f64>,
+    /// Rotor armature (reflected inertia) of the 12 leg joints, kg·m²; None keeps the MJCF's
+    /// (built-in: 0.01).
+    pub joint_armature: Option<f64>,
+    /// Multiplies the mass and inertia of every robot body (uniform density change; the
+    /// payload is added after, unscaled).
+    pub mass_scale: f64,
+    /// Multiplies the motor torque, the torque limit included (see `motor`).
+    pub motor_strength: f64,
 }
 
 impl Default for PhysicsParams {
@@ -53,6 +80,11 @@ impl Default for PhysicsParams {
             substeps: 4,
             ground_friction: 0.8,
             payload_kg: 0.0,
+            joint_damping: None,
+            joint_frictionloss: None,
+            joint_armature: None,
+            mass_scale: 1.0,
+            motor_strength: 1.0,
         }
     }
 }
@@ -82,6 +114,29 @@ impl PhysicsParams {
                 format!("{} must be finite and >= 0", self.payload_kg),
             );
         }
+        let in_range = |field: &'static str, x: f64, (lo, hi): (f64, f64)| {
+            if x.is_finite() && (lo..=hi).contains(&x) {
+                Ok(())
+            } else {
+                bad(field, format!("{x} must be in [{lo}, {hi}]"))
+            }
+        };
+        let optional = [
+            ("joint_damping", self.joint_damping, JOINT_DAMPING_RANGE),
+            (
+                "joint_frictionloss",
+                self.joint_frictionloss,
+                JOINT_FRICTIONLOSS_RANGE,
+            ),
+            ("joint_armature", self.joint_armature, JOINT_ARMATURE_RANGE),
+        ];
+        for (field, x, range) in optional {
+            if let Some(x) = x {
+                in_range(field, x, range)?;
+            }
+        }
+        in_range("mass_scale", self.mass_scale, MASS_SCALE_RANGE)?;
+        in_range("motor_strength", self.motor_strength, MOTOR_STRENGTH_RANGE)?;
         Ok(())
     }
 }
@@ -258,8 +313,38 @@ impl Go1Model {
         let max_priority = mj.geom_priority().iter().copied().max().unwrap_or(0);
         mj.geom_priority_mut()[floor_geom] = max_priority + 1;
         mj.geom_friction_mut()[floor_geom][0] = params.ground_friction;
+        // Only values that differ are written, and constants are only recomputed then, so
+        // the defaults leave the compiled model untouched.
+        let mut changed = false;
+        let mut set_dofs = |values: &mut [f64], x: Option<f64>| {
+            if let Some(x) = x {
+                for &d in &joint_dof {
+                    if values[d] != x {
+                        values[d] = x;
+                        changed = true;
+                    }
+                }
+            }
+        };
+        set_dofs(mj.dof_damping_mut(), params.joint_damping);
+        set_dofs(mj.dof_frictionloss_mut(), params.joint_frictionloss);
+        set_dofs(mj.dof_armature_mut(), params.joint_armature);
+        if params.mass_scale != 1.0 {
+            let robot: Vec<usize> = (1..mj.ffi().nbody as usize)
+                .filter(|&b| root_of(mj.body_parentid(), b) == trunk_body)
+                .collect();
+            for b in robot {
+                mj.body_mass_mut()[b] *= params.mass_scale;
+                for x in &mut mj.body_inertia_mut()[b] {
+                    *x *= params.mass_scale;
+                }
+            }
+            changed = true;
+        }
         if params.payload_kg > 0.0 {
             add_point_mass(&mut mj, trunk_body, params.payload_kg);
+        } else if changed {
+            set_const(&mut mj);
         }
 
         let parent = mj.body_parentid();
@@ -403,6 +488,12 @@ fn add_point_mass(mj: &mut MjModel, body: usize, mass: f64) {
     mj.body_ipos_mut()[body] = c1;
     mj.body_iquat_mut()[body] = quat;
     mj.body_inertia_mut()[body] = eigval;
+    set_const(mj);
+}
+
+/// Recomputes the model's derived constants (subtree masses, inverse weights, statistics)
+/// after masses, inertias or armatures changed.
+fn set_const(mj: &mut MjModel) {
     // SAFETY: a temporary mjData for mj_setConst, freed right after.
     unsafe {
         let m = mj.ffi_mut() as *mut mujoco_c::mjModel;
@@ -470,6 +561,7 @@ mod tests {
             substeps: 2,
             ground_friction: 0.5,
             payload_kg: 3.0,
+            ..Default::default()
         };
         let m = Go1Model::builtin(&p).unwrap();
         assert_eq!(m.physics_dt(), 0.001);
@@ -512,6 +604,119 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    /// The arrays the robot parameters write, and what mj_setConst derives from them.
+    fn robot_arrays(mj: &MjModel) -> Vec<f64> {
+        let mut v = Vec::new();
+        v.extend_from_slice(mj.dof_damping());
+        v.extend_from_slice(mj.dof_frictionloss());
+        v.extend_from_slice(mj.dof_armature());
+        v.extend_from_slice(mj.dof_invweight0());
+        v.extend_from_slice(mj.body_mass());
+        v.extend_from_slice(mj.body_subtreemass());
+        v.extend(mj.body_inertia().iter().flatten());
+        v.extend(mj.body_ipos().iter().flatten());
+        v
+    }
+
+    #[test]
+    fn default_robot_parameters_leave_the_compiled_mjcf_untouched() {
+        let raw = MjModel::from_xml_string(BUILTIN_MJCF).unwrap();
+        let m = builtin();
+        assert_eq!(robot_arrays(m.mj()), robot_arrays(&raw));
+        // The nominal values given explicitly are the same model, and are the MJCF's.
+        let nominal = PhysicsParams {
+            joint_damping: Some(BUILTIN_JOINT_DAMPING),
+            joint_frictionloss: Some(BUILTIN_JOINT_FRICTIONLOSS),
+            joint_armature: Some(BUILTIN_JOINT_ARMATURE),
+            ..Default::default()
+        };
+        let n = Go1Model::builtin(&nominal).unwrap();
+        assert_eq!(robot_arrays(n.mj()), robot_arrays(&raw));
+        assert_eq!(n.total_mass(), m.total_mass());
+    }
+
+    #[test]
+    fn robot_parameters_change_the_model() {
+        let p = PhysicsParams {
+            joint_damping: Some(2.0),
+            joint_frictionloss: Some(0.1),
+            joint_armature: Some(0.02),
+            mass_scale: 1.1,
+            payload_kg: 1.0,
+            ..Default::default()
+        };
+        let m = Go1Model::builtin(&p).unwrap();
+        let mj = m.mj();
+        for &d in m.joint_dof_addr() {
+            assert_eq!(mj.dof_damping()[d], 2.0);
+            assert_eq!(mj.dof_frictionloss()[d], 0.1);
+            assert_eq!(mj.dof_armature()[d], 0.02);
+        }
+        // The free joint keeps its own (zero) values.
+        let f = m.free_dof_addr();
+        assert!(mj.dof_damping()[f..f + 6].iter().all(|&x| x == 0.0));
+        // The payload is added after scaling, unscaled.
+        assert!(
+            (m.total_mass() - (12.744 * 1.1 + 1.0)).abs() < 1e-9,
+            "{}",
+            m.total_mass()
+        );
+        let nominal = builtin();
+        let thigh = mj.name_to_id(MjtObjBase::mjOBJ_BODY, "FR_thigh").unwrap();
+        assert!((mj.body_inertia()[thigh][0] - 1.1 * nominal.mj().body_inertia()[thigh][0]).abs() < 1e-12);
+        // Derived constants follow: heavier armature, smaller inverse joint weight.
+        let d = m.joint_dof_addr()[2];
+        assert!(mj.dof_invweight0()[d] < nominal.mj().dof_invweight0()[d]);
+    }
+
+    #[test]
+    fn builtin_joint_constants_are_the_mjcf_values() {
+        let m = builtin();
+        for &d in m.joint_dof_addr() {
+            assert_eq!(m.mj().dof_damping()[d], BUILTIN_JOINT_DAMPING);
+            assert_eq!(m.mj().dof_frictionloss()[d], BUILTIN_JOINT_FRICTIONLOSS);
+            assert_eq!(m.mj().dof_armature()[d], BUILTIN_JOINT_ARMATURE);
+        }
+    }
+
+    #[test]
+    fn out_of_range_robot_parameters_name_their_field() {
+        let field = |p: PhysicsParams| match Go1Model::builtin(&p) {
+            Err(ModelError::Param { field, .. }) => field,
+            other => panic!("{other:?}"),
+        };
+        let d = PhysicsParams::default();
+        assert_eq!(
+            field(PhysicsParams {
+                joint_damping: Some(-1.0),
+                ..d
+            }),
+            "joint_damping"
+        );
+        assert_eq!(
+            field(PhysicsParams {
+                joint_frictionloss: Some(f64::NAN),
+                ..d
+            }),
+            "joint_frictionloss"
+        );
+        assert_eq!(
+            field(PhysicsParams {
+                joint_armature: Some(2.0),
+                ..d
+            }),
+            "joint_armature"
+        );
+        assert_eq!(field(PhysicsParams { mass_scale: 0.0, ..d }), "mass_scale");
+        assert_eq!(
+            field(PhysicsParams {
+                motor_strength: 1.6,
+                ..d
+            }),
+            "motor_strength"
+        );
     }
 
     #[test]

@@ -1,5 +1,8 @@
 //! Motor model: Unitree's per-joint servo / damping law, torque clamping at the Go1 limits,
-//! and a fixed command latency. Evaluated at every physics substep.
+//! a strength scale and a fixed command latency. Evaluated at every physics substep.
+//!
+//! Strength `s` multiplies the clamped torque: τ = s·clamp(law, ±limit), the same as
+//! clamp(s·law, ±s·limit), so a weaker motor is weaker at its limit too.
 
 use std::collections::VecDeque;
 
@@ -71,6 +74,7 @@ pub struct Motors {
     /// (substep index at which it takes effect, command), in increasing order.
     pending: VecDeque<(u64, MotorCommand)>,
     delay_substeps: u64,
+    strength: f64,
     tau: [f64; NUM_JOINTS],
 }
 
@@ -83,8 +87,19 @@ impl Motors {
             active: MotorCommand::damping(DEFAULT_DAMPING_KD),
             pending: VecDeque::with_capacity(capacity),
             delay_substeps,
+            strength: 1.0,
             tau: [0.0; NUM_JOINTS],
         }
+    }
+
+    /// Scales every torque, limit included, by `strength` (1: nominal).
+    pub fn with_strength(mut self, strength: f64) -> Self {
+        self.strength = strength;
+        self
+    }
+
+    pub fn strength(&self) -> f64 {
+        self.strength
     }
 
     /// Latency rounded to whole substeps of `physics_dt`.
@@ -140,7 +155,7 @@ impl Motors {
             self.pending.pop_front();
         }
         for j in 0..NUM_JOINTS {
-            self.tau[j] = self.active.torque(j, q[j], dq[j]);
+            self.tau[j] = self.strength * self.active.torque(j, q[j], dq[j]);
         }
         &self.tau
     }
@@ -238,6 +253,23 @@ mod tests {
             assert!(m.pending.len() <= delay as usize + 1);
         }
         assert_eq!(m.pending.capacity(), cap);
+    }
+
+    #[test]
+    fn strength_scales_the_torque_and_its_limit() {
+        let (q, dq) = ([0.0; NUM_JOINTS], [0.0; NUM_JOINTS]);
+        let mut m = Motors::new(0).with_strength(0.9);
+        m.push(0, servo(0.0, 0.0, 0.0, 0.0, 2.0));
+        assert!((m.update(0, &q, &dq)[0] - 1.8).abs() < 1e-12);
+        m.push(1, servo(0.0, 0.0, 0.0, 0.0, 1000.0));
+        assert!((m.update(1, &q, &dq)[2] - 0.9 * 35.55f32 as f64).abs() < 1e-9);
+        // Nominal strength is exactly the old law.
+        let mut m = Motors::new(0);
+        m.push(0, servo(20.0, 0.5, 1.0, 0.2, 0.3));
+        assert_eq!(
+            m.update(0, &[0.9; NUM_JOINTS], &[-1.0; NUM_JOINTS])[1],
+            servo(20.0, 0.5, 1.0, 0.2, 0.3).torque(1, 0.9, -1.0)
+        );
     }
 
     #[test]

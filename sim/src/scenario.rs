@@ -8,7 +8,10 @@ use gaitd_schema::{operator_mode, Message, OperatorCmd};
 use serde::{Deserialize, Serialize};
 
 use crate::env::{EnvConfig, InitialPose};
-use crate::model::PhysicsParams;
+use crate::model::{
+    PhysicsParams, JOINT_ARMATURE_RANGE, JOINT_DAMPING_RANGE, JOINT_FRICTIONLOSS_RANGE, MASS_SCALE_RANGE,
+    MOTOR_STRENGTH_RANGE,
+};
 
 /// Bounds beyond which a scenario value is a mistake rather than an experiment.
 pub const MAX_PAYLOAD_KG: f64 = 20.0;
@@ -84,6 +87,18 @@ pub struct Scenario {
     pub substeps: u32,
     pub ground_friction: f64,
     pub payload_kg: f64,
+    /// Leg-joint damping (N·m·s/rad), friction loss (N·m) and armature (kg·m²); absent keeps
+    /// the model file's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub joint_damping: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub joint_frictionloss: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub joint_armature: Option<f64>,
+    /// Multiplies every robot body's mass and inertia.
+    pub mass_scale: f64,
+    /// Multiplies the motor torque and its limit.
+    pub motor_strength: f64,
     pub command_latency_s: f64,
     pub ambient_temperature_c: f64,
     pub initial_pose: InitialPose,
@@ -103,6 +118,11 @@ impl Default for Scenario {
             substeps: p.substeps,
             ground_friction: p.ground_friction,
             payload_kg: p.payload_kg,
+            joint_damping: p.joint_damping,
+            joint_frictionloss: p.joint_frictionloss,
+            joint_armature: p.joint_armature,
+            mass_scale: p.mass_scale,
+            motor_strength: p.motor_strength,
             command_latency_s: e.latency_s,
             ambient_temperature_c: e.ambient_temperature_c,
             initial_pose: e.initial_pose,
@@ -193,6 +213,23 @@ impl Scenario {
         }
         check_positive("ground_friction", self.ground_friction, 10.0)?;
         check_range("payload_kg", self.payload_kg, 0.0, MAX_PAYLOAD_KG)?;
+        for (field, x, (lo, hi)) in [
+            ("joint_damping", self.joint_damping, JOINT_DAMPING_RANGE),
+            (
+                "joint_frictionloss",
+                self.joint_frictionloss,
+                JOINT_FRICTIONLOSS_RANGE,
+            ),
+            ("joint_armature", self.joint_armature, JOINT_ARMATURE_RANGE),
+        ] {
+            if let Some(x) = x {
+                check_range(field, x, lo, hi)?;
+            }
+        }
+        let (lo, hi) = MASS_SCALE_RANGE;
+        check_range("mass_scale", self.mass_scale, lo, hi)?;
+        let (lo, hi) = MOTOR_STRENGTH_RANGE;
+        check_range("motor_strength", self.motor_strength, lo, hi)?;
         check_range("command_latency_s", self.command_latency_s, 0.0, MAX_LATENCY_S)?;
         check_range(
             "ambient_temperature_c",
@@ -290,6 +327,11 @@ impl Scenario {
             substeps: self.substeps,
             ground_friction: self.ground_friction,
             payload_kg: self.payload_kg,
+            joint_damping: self.joint_damping,
+            joint_frictionloss: self.joint_frictionloss,
+            joint_armature: self.joint_armature,
+            mass_scale: self.mass_scale,
+            motor_strength: self.motor_strength,
         }
     }
 
@@ -380,6 +422,11 @@ mod tests {
         assert_eq!(err_field("ground_friction = 0.0"), "ground_friction");
         assert_eq!(err_field("substeps = 0"), "substeps");
         assert_eq!(err_field("payload_kg = -2.0"), "payload_kg");
+        assert_eq!(err_field("joint_damping = -0.1"), "joint_damping");
+        assert_eq!(err_field("joint_frictionloss = 50.0"), "joint_frictionloss");
+        assert_eq!(err_field("joint_armature = nan"), "joint_armature");
+        assert_eq!(err_field("mass_scale = 0.1"), "mass_scale");
+        assert_eq!(err_field("motor_strength = 3.0"), "motor_strength");
         assert_eq!(err_field("command_latency_s = inf"), "command_latency_s");
         assert_eq!(
             err_field("[[commands]]\nt = 1.0\n[[commands]]\nt = 0.5"),
@@ -451,5 +498,24 @@ mod tests {
         });
         let back = Scenario::from_str(&s.to_toml_string()).unwrap();
         assert_eq!(back, s);
+        s.joint_damping = Some(1.5);
+        s.joint_armature = Some(0.02);
+        s.mass_scale = 1.05;
+        let back = Scenario::from_str(&s.to_toml_string()).unwrap();
+        assert_eq!(back, s);
+    }
+
+    #[test]
+    fn robot_parameters_reach_the_physics_params() {
+        let s = Scenario::from_str(
+            "joint_damping = 2.0\njoint_frictionloss = 0.1\njoint_armature = 0.015\nmass_scale = 1.1\nmotor_strength = 0.9",
+        )
+        .unwrap();
+        let p = s.physics_params();
+        assert_eq!(p.joint_damping, Some(2.0));
+        assert_eq!(p.joint_frictionloss, Some(0.1));
+        assert_eq!(p.joint_armature, Some(0.015));
+        assert_eq!((p.mass_scale, p.motor_strength), (1.1, 0.9));
+        assert!(p.validate().is_ok());
     }
 }

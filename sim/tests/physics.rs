@@ -332,3 +332,51 @@ fn imu_matches_mujoco_sensors_in_motion() {
     // Sensors see the state before the last integration, fill_state the state after it.
     assert!(worst[0] < 0.1 && worst[1] < 0.05, "{worst:?}");
 }
+
+/// Joint angles after 0.2 s of a constant feed-forward torque from the standing start.
+fn swing_under(p: &PhysicsParams) -> ([f64; NUM_JOINTS], f32) {
+    let m = std::sync::Arc::new(Go1Model::builtin(p).unwrap());
+    let mut env = Go1Env::new(
+        m,
+        EnvConfig {
+            initial_pose: InitialPose::Standing,
+            ..Default::default()
+        },
+    );
+    let mut c = LowCmd::empty(0);
+    c.mode = [motor_mode::SERVO; NUM_JOINTS];
+    c.tau_ff = [2.0; NUM_JOINTS];
+    for _ in 0..66 {
+        env.set_command(&c);
+        env.step_tick();
+    }
+    let mut s = LowState::empty(0);
+    env.fill_state(&mut s);
+    (env.joint_q(), s.tau_est[0])
+}
+
+#[test]
+fn robot_parameters_change_the_dynamics_and_defaults_do_not() {
+    let d = PhysicsParams::default();
+    let (q0, tau0) = swing_under(&d);
+    assert_eq!(tau0, 2.0);
+    // The nominal values given explicitly: bit-identical motion.
+    let nominal = PhysicsParams {
+        joint_damping: Some(model::BUILTIN_JOINT_DAMPING),
+        joint_frictionloss: Some(model::BUILTIN_JOINT_FRICTIONLOSS),
+        joint_armature: Some(model::BUILTIN_JOINT_ARMATURE),
+        ..d
+    };
+    assert_eq!(swing_under(&nominal).0, q0);
+    let (q1, _) = swing_under(&PhysicsParams {
+        joint_damping: Some(2.5),
+        ..d
+    });
+    let moved = (0..NUM_JOINTS).map(|j| (q1[j] - q0[j]).abs()).fold(0.0, f64::max);
+    assert!(moved > 1e-3, "damping did not change the motion: {moved}");
+    let (_, tau) = swing_under(&PhysicsParams {
+        motor_strength: 0.9,
+        ..d
+    });
+    assert!((tau - 1.8).abs() < 1e-6, "{tau}");
+}

@@ -102,7 +102,16 @@ impl Proc {
 
     /// Like [`Proc::spawn`], with extra environment variables.
     pub fn spawn_env(name: &str, args: &[&str], env: &[(&str, &str)]) -> Proc {
-        let child = Command::new(bin(name))
+        Self::spawn_env_without(name, args, env, &[])
+    }
+
+    /// As `spawn_env`, with the variables `unset` removed from the child's environment.
+    pub fn spawn_env_without(name: &str, args: &[&str], env: &[(&str, &str)], unset: &[&str]) -> Proc {
+        let mut cmd = Command::new(bin(name));
+        for v in unset {
+            cmd.env_remove(v);
+        }
+        let child = cmd
             .args(args)
             .envs(env.iter().copied())
             .stdin(Stdio::null())

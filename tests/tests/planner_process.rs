@@ -145,9 +145,27 @@ fn calibrate_prints_the_whole_ladder_and_the_chosen_budget() {
     );
     assert!(o.stdout.contains("chosen: calibrated H 4 N "), "{}", o.stdout);
 
-    let o = Proc::spawn("gaitd", &["--calibrate"]).wait(Duration::from_secs(30));
+    // Without --weights the default is looked up; $GAITD_WEIGHTS, when set, is the only place.
+    let missing = dir.path("no-weights").display().to_string();
+    let o = Proc::spawn_env("gaitd", &["--calibrate"], &[("GAITD_WEIGHTS", &missing)])
+        .wait(Duration::from_secs(30));
     assert_eq!(o.status.and_then(|s| s.code()), Some(2), "{o:?}");
-    assert!(o.stderr.contains("need a weights directory"), "{}", o.stderr);
+    assert!(
+        o.stderr.contains("need a weights directory")
+            && o.stderr.contains(&missing)
+            && o.stderr.contains("--weights DIR"),
+        "{}",
+        o.stderr
+    );
+    // $GAITD_WEIGHTS names the default.
+    let o =
+        Proc::spawn_env("gaitd", &["--calibrate"], &[("GAITD_WEIGHTS", &w)]).wait(Duration::from_secs(60));
+    o.assert_success();
+    assert!(
+        o.stderr.contains(&format!("weights: {w} (the default")),
+        "{}",
+        o.stderr
+    );
 }
 
 #[test]
@@ -323,6 +341,16 @@ fn bad_weights_are_refused_at_start_up_each_with_its_own_error() {
             }),
             "truncated",
         ),
+        (
+            "gamma",
+            Box::new(|d: &Path| {
+                let m = d.join("manifest.toml");
+                let t = std::fs::read_to_string(&m).unwrap();
+                assert!(t.contains("\ngamma = 0.99\n"), "manifest lacks gamma 0.99");
+                std::fs::write(&m, t.replace("\ngamma = 0.99\n", "\ngamma = 0.9\n")).unwrap();
+            }),
+            "planner.gamma is 0.99",
+        ),
     ];
     let mut messages = Vec::new();
     for (name, break_it, expect) in &cases {
@@ -352,14 +380,15 @@ fn bad_weights_are_refused_at_start_up_each_with_its_own_error() {
         );
         messages.push(d.stderr.lines().last().unwrap_or_default().to_string());
     }
-    // Four different problems, four different messages.
+    // Five different problems, five different messages.
     for i in 0..messages.len() {
         for j in i + 1..messages.len() {
             assert_ne!(messages[i], messages[j]);
         }
     }
-    // And a mode that needs weights, without them, is a config error naming the field.
-    let d = Proc::spawn(
+    // And a mode that needs weights, without them and without a default, says where it looked.
+    let missing = dir.path("no-weights").display().to_string();
+    let d = Proc::spawn_env(
         "gaitd",
         &[
             "--lockstep",
@@ -368,8 +397,13 @@ fn bad_weights_are_refused_at_start_up_each_with_its_own_error() {
             "--mode",
             "mppi",
         ],
+        &[("GAITD_WEIGHTS", &missing)],
     )
     .wait(Duration::from_secs(30));
     assert_eq!(d.status.and_then(|s| s.code()), Some(2), "{d:?}");
-    assert!(d.stderr.contains("weights"), "{}", d.stderr);
+    assert!(
+        d.stderr.contains("weights") && d.stderr.contains(&missing),
+        "{}",
+        d.stderr
+    );
 }

@@ -12,7 +12,7 @@ pub enum WeightsError {
     Parse { path: PathBuf, message: String },
     #[error("manifest: format is \"{found}\", expected \"{expected}\"")]
     Format { found: String, expected: &'static str },
-    #[error("manifest: format_version is {found}, this build reads version {supported}")]
+    #[error("manifest: format_version is {found}, this build reads version {supported}{}", version_hint(*found))]
     FormatVersion { found: i64, supported: u32 },
     #[error("manifest: observation.layout_hash \"{value}\" is not a hex u64 (like \"0x0123456789abcdef\")")]
     LayoutHashSyntax { value: String },
@@ -77,6 +77,15 @@ pub enum WeightsError {
     Exists { path: PathBuf, why: &'static str },
     #[error("cannot serialise {what}: {message}")]
     Serialise { what: &'static str, message: String },
+}
+
+fn version_hint(found: i64) -> &'static str {
+    if found == 1 {
+        " (version 1's value network had one output; version 2 has one per reward term, \
+         plus reward.scales and reward.gamma: retrain or re-export the weights)"
+    } else {
+        ""
+    }
 }
 
 fn size_problem(found: u64, expected: u64) -> String {

@@ -14,12 +14,15 @@ pub mod obs;
 mod write;
 
 pub use error::WeightsError;
-pub use manifest::{Control, FieldSpec, Manifest, NetworkSpec, Normalisation, ObservationSpec, RewardSpec};
+pub use manifest::{
+    Control, FieldSpec, Manifest, NetworkSpec, Normalisation, ObservationSpec, RewardSpec, TrainingSpec,
+};
 pub use network::{Activation, Layer, Network, Role};
 pub use write::{random, random_manifest, serialise_tensors, write, write_random, Summary};
 
 pub const FORMAT: &str = "gaitd-dreamer";
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: the value net has one output per reward term; `[reward] scales` and `gamma`; `[training]`.
+pub const FORMAT_VERSION: u32 = 2;
 pub const MANIFEST_FILE: &str = "manifest.toml";
 /// The tensors file name the writers here use.
 pub const TENSORS_FILE: &str = "dreamer.safetensors";

@@ -58,6 +58,32 @@ fn main() -> ExitCode {
                     "  control: dt {} s, kp {}, kd {}, action clip {}",
                     m.control.dt_s, m.control.kp, m.control.kd, m.control.action_clip
                 );
+                let r = &m.reward;
+                println!(
+                    "  reward: {} scaled by {:?}, value γ {}",
+                    r.terms.join(", "),
+                    r.scales,
+                    r.gamma
+                );
+                if let Some(t) = &m.training {
+                    let mut parts = Vec::new();
+                    if let Some(tool) = &t.tool {
+                        parts.push(tool.clone());
+                    }
+                    if let Some(c) = &t.created_utc {
+                        parts.push(c.clone());
+                    }
+                    for (what, v) in [("episodes", t.episodes), ("ticks", t.ticks), ("seed", t.seed)] {
+                        if let Some(v) = v {
+                            parts.push(format!("{what} {v}"));
+                        }
+                    }
+                    if let Some(d) = t.dagger_rounds {
+                        parts.push(format!("DAgger rounds {d}"));
+                    }
+                    parts.extend(t.metrics.iter().map(|(k, v)| format!("{k} {v}")));
+                    println!("  training: {}", parts.join(", "));
+                }
                 for role in Role::ALL {
                     let net = d.network(role);
                     let spec = net.spec();

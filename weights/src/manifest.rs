@@ -25,6 +25,9 @@ pub struct Manifest {
     pub reward: RewardSpec,
     /// policy, dynamics, reward and value; no others.
     pub networks: BTreeMap<String, NetworkSpec>,
+    /// What the weights were trained on and how well (informational; random weights omit it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training: Option<TrainingSpec>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,11 +78,46 @@ pub struct Control {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RewardSpec {
-    /// The reward net's outputs, in order: exactly `REWARD_TERMS`.
+    /// The reward net's outputs, in order: exactly `REWARD_TERMS`. The value net has one
+    /// output per term, in the same order.
     pub terms: Vec<String>,
-    /// α1..α4 the value net was trained with (informational).
+    /// Each term is trained as r_i / scale_i, so no term swamps the others: the reward and
+    /// value nets' outputs are in these scaled units (raw = scaled × scale).
+    #[serde(serialize_with = "short_f32s")]
+    pub scales: Vec<f32>,
+    /// The discount the value net was trained with: the planner must bootstrap with the same.
+    #[serde(serialize_with = "short_f32")]
+    pub gamma: f32,
+    /// α1..α4 the weights suggest for deployment (informational: the planner's config decides).
     #[serde(serialize_with = "short_f32s")]
     pub value_alphas: Vec<f32>,
+}
+
+/// A summary of the training data and its metrics, for people and reports; nothing reads it
+/// to run. Every field is optional.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingSpec {
+    /// The tool (and version) that trained the weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tool: Option<String>,
+    /// When they were written, e.g. "2025-01-31T12:00:00Z".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub created_utc: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Episodes and control ticks of data trained on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episodes: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ticks: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dagger_rounds: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub notes: Option<String>,
+    /// Named results (validation losses, returns, …), each finite.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub metrics: BTreeMap<String, f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -149,10 +187,12 @@ impl ObservationSpec {
 }
 
 impl RewardSpec {
-    /// The required terms with the given α1..α4.
+    /// The required terms with the given α1..α4, unit scales and γ = 0.99.
     pub fn with_alphas(value_alphas: [f32; 4]) -> RewardSpec {
         RewardSpec {
             terms: REWARD_TERMS.iter().map(|t| t.to_string()).collect(),
+            scales: vec![1.0; REWARD_TERMS.len()],
+            gamma: 0.99,
             value_alphas: value_alphas.to_vec(),
         }
     }
@@ -354,9 +394,36 @@ impl Manifest {
                 format!("{:?} must be exactly {REWARD_TERMS:?}", r.terms),
             ));
         }
+        check_all("reward.scales", &r.scales, REWARD_TERMS.len(), |x| {
+            (x <= 0.0).then_some("must be > 0")
+        })?;
+        check_scalar("reward.gamma", r.gamma, |x| {
+            (x <= 0.0 || x > 1.0).then_some("must be in (0, 1]")
+        })?;
         check_all("reward.value_alphas", &r.value_alphas, REWARD_TERMS.len(), |_| {
             None
-        })
+        })?;
+        if let Some(t) = &self.training {
+            // TOML integers are i64: a larger count could not be written.
+            for (field, v) in [
+                ("training.seed", t.seed),
+                ("training.episodes", t.episodes),
+                ("training.ticks", t.ticks),
+            ] {
+                if let Some(v) = v.filter(|&v| v > i64::MAX as u64) {
+                    return Err(invalid(field, format!("{v} must be ≤ {}", i64::MAX)));
+                }
+            }
+            for (name, &v) in &t.metrics {
+                if !v.is_finite() {
+                    return Err(invalid(
+                        &format!("training.metrics.{name}"),
+                        format!("{v} is not finite"),
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 }
 

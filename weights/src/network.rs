@@ -93,8 +93,8 @@ impl Role {
         match self {
             Role::Policy => ACTION_DIM,
             Role::Dynamics => OBS_DIM,
-            Role::Reward => REWARD_TERMS.len(),
-            Role::Value => 1,
+            // One discounted return per reward term, so the planner weighs them with its own α.
+            Role::Reward | Role::Value => REWARD_TERMS.len(),
         }
     }
 }
@@ -208,7 +208,7 @@ mod tests {
         assert_eq!(Role::Policy.inputs(), 2100);
         assert_eq!(Role::Dynamics.inputs(), 82);
         assert_eq!(Role::Reward.outputs(), 4);
-        assert_eq!(Role::Value.outputs(), 1);
+        assert_eq!(Role::Value.outputs(), 4);
         assert_eq!(Role::from_name("reward"), Some(Role::Reward));
         assert_eq!(Role::from_name("critic"), None);
     }

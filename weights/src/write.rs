@@ -74,6 +74,7 @@ pub fn random_manifest(hidden: &[usize]) -> Manifest {
         },
         reward: RewardSpec::with_alphas([1.0; 4]),
         networks,
+        training: None,
     }
 }
 

@@ -350,25 +350,166 @@ fn wrong_format_and_version_are_named() {
     let dir = weights(&s);
     // A newer version's extra fields must not hide the version.
     edit_manifest_text(&dir, |t| {
-        t.replace("format_version = 1", "format_version = 2\nquantised = true")
+        assert!(t.contains("format_version = 2\n"), "{t}");
+        t.replace("format_version = 2", "format_version = 3\nquantised = true")
     });
     let e = load(&dir).unwrap_err();
     assert!(
         matches!(
             e,
             WeightsError::FormatVersion {
-                found: 2,
-                supported: 1
+                found: 3,
+                supported: 2
             }
         ),
         "{e:?}"
     );
-    assert!(message(&e).contains("format_version is 2"), "{e}");
+    assert!(message(&e).contains("format_version is 3"), "{e}");
+
+    // Version 1 (one value output, no scales or gamma) is named as such, not as missing fields.
+    edit_manifest_text(&dir, |t| {
+        t.replace("format_version = 3\nquantised = true", "format_version = 1")
+            .replace("\ngamma = 0.99\n", "\n")
+    });
+    let e = load(&dir).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            WeightsError::FormatVersion {
+                found: 1,
+                supported: 2
+            }
+        ),
+        "{e:?}"
+    );
+    let m = message(&e);
+    assert!(
+        m.contains("format_version is 1") && m.contains("one output") && m.contains("version 2"),
+        "{m}"
+    );
+    edit_manifest_text(&dir, |t| t.replace("format_version = 1", "format_version = 2"));
 
     edit_manifest_text(&dir, |t| t.replace("\"gaitd-dreamer\"", "\"onnx\""));
     let e = load(&dir).unwrap_err();
     assert!(
         matches!(&e, WeightsError::Format { found, .. } if found == "onnx"),
+        "{e:?}"
+    );
+}
+
+#[test]
+fn bad_reward_scales_and_gamma_are_named() {
+    let s = Scratch::new("bad_scales_gamma");
+    let dir = weights(&s);
+    type Edit = fn(&mut gaitd_weights::Manifest);
+    let cases: [(Edit, &str, &str); 6] = [
+        (|m| m.reward.scales[1] = 0.0, "reward.scales[1]", "must be > 0"),
+        (
+            |m| m.reward.scales[3] = f32::NAN,
+            "reward.scales[3]",
+            "not finite",
+        ),
+        (
+            |m| {
+                m.reward.scales.pop();
+            },
+            "reward.scales",
+            "has 3 values, expected 4",
+        ),
+        (|m| m.reward.gamma = 0.0, "reward.gamma", "must be in (0, 1]"),
+        (|m| m.reward.gamma = 1.01, "reward.gamma", "must be in (0, 1]"),
+        (|m| m.reward.gamma = f32::INFINITY, "reward.gamma", "not finite"),
+    ];
+    let valid = std::fs::read_to_string(dir.join(MANIFEST_FILE)).unwrap();
+    for (edit, field, why) in cases {
+        edit_manifest(&dir, edit);
+        let e = load(&dir).unwrap_err();
+        assert!(
+            matches!(&e, WeightsError::InvalidValue { field: f, .. } if f == field),
+            "{field}: {e:?}"
+        );
+        let m = message(&e);
+        assert!(m.contains(field) && m.contains(why), "{m}");
+        std::fs::write(dir.join(MANIFEST_FILE), &valid).unwrap();
+    }
+    load(&dir).unwrap();
+    // gamma = 1 (no discount) is allowed.
+    edit_manifest(&dir, |m| m.reward.gamma = 1.0);
+    load(&dir).unwrap();
+
+    // Both are required.
+    for key in ["scales", "gamma"] {
+        let fresh = s.join(key);
+        write_random(&fresh, 3, &HIDDEN).unwrap();
+        edit_manifest_text(&fresh, |t| {
+            t.lines()
+                .filter(|l| !l.starts_with(&format!("{key} =")))
+                .collect::<Vec<_>>()
+                .join("\n")
+        });
+        let e = load(&fresh).unwrap_err();
+        assert!(matches!(e, WeightsError::Parse { .. }), "{e:?}");
+        let m = message(&e);
+        assert!(m.contains("missing field") && m.contains(key), "{m}");
+    }
+}
+
+#[test]
+fn training_table_is_optional_checked_and_closed() {
+    let s = Scratch::new("training_table");
+    let dir = weights(&s);
+    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).unwrap();
+    assert!(
+        !text.contains("[training]"),
+        "random weights have no training table: {text}"
+    );
+    edit_manifest_text(&dir, |t| {
+        format!(
+            "{t}\n[training]\ntool = \"gaitd-train 0.1.0\"\nepisodes = 12\n\n[training.metrics]\nvalue_loss = 0.25\n"
+        )
+    });
+    let d = load(&dir).unwrap();
+    let t = d.manifest.training.as_ref().unwrap();
+    assert_eq!(
+        (t.tool.as_deref(), t.episodes, t.ticks),
+        (Some("gaitd-train 0.1.0"), Some(12), None)
+    );
+    assert_eq!(t.metrics["value_loss"], 0.25);
+
+    edit_manifest_text(&dir, |t| t.replace("value_loss = 0.25", "value_loss = nan"));
+    let e = load(&dir).unwrap_err();
+    assert!(
+        matches!(&e, WeightsError::InvalidValue { field, .. } if field == "training.metrics.value_loss"),
+        "{e:?}"
+    );
+    assert!(message(&e).contains("not finite"), "{e}");
+
+    edit_manifest_text(&dir, |t| {
+        t.replace("value_loss = nan", "value_loss = 0.25")
+            .replace("episodes = 12", "episodes = 12\nlr = 0.001")
+    });
+    let e = load(&dir).unwrap_err();
+    assert!(matches!(e, WeightsError::Parse { .. }), "{e:?}");
+    assert!(
+        message(&e).contains("unknown field") && message(&e).contains("lr"),
+        "{e}"
+    );
+
+    edit_manifest_text(&dir, |t| t.replace("episodes = 12\nlr = 0.001", "episodes = -1"));
+    let e = load(&dir).unwrap_err();
+    assert!(
+        matches!(e, WeightsError::Parse { .. }) && message(&e).contains("episodes"),
+        "{e:?}"
+    );
+
+    let mut m = gaitd_weights::random_manifest(&HIDDEN);
+    m.training = Some(gaitd_weights::TrainingSpec {
+        seed: Some(u64::MAX),
+        ..Default::default()
+    });
+    let e = m.validate().unwrap_err();
+    assert!(
+        matches!(&e, WeightsError::InvalidValue { field, .. } if field == "training.seed"),
         "{e:?}"
     );
 }

@@ -4,8 +4,8 @@ mod common;
 
 use common::{Scratch, HIDDEN};
 use gaitd_weights::{
-    load, random, random_manifest, write, write_random, Activation, Layer, Network, Role, WeightsError,
-    PAPER_HIDDEN, TENSORS_FILE,
+    load, random, random_manifest, write, write_random, Activation, Layer, Network, Role, TrainingSpec,
+    WeightsError, PAPER_HIDDEN, TENSORS_FILE,
 };
 
 #[test]
@@ -45,6 +45,11 @@ fn random_weights_load_back_equal() {
         // Output layers are scaled down so dynamics deltas and rewards stay small.
         assert!(y.iter().all(|v| v.abs() < 1.0), "{}: {y:?}", net.name);
     }
+    assert_eq!(loaded.value.outputs(), 4, "one return per reward term");
+    let r = &loaded.manifest.reward;
+    assert_eq!((r.scales.as_slice(), r.gamma), (&[1.0; 4][..], 0.99));
+    assert_eq!(loaded.manifest.format_version, 2);
+    assert!(loaded.manifest.training.is_none());
     assert_eq!(loaded.policy.layers[2].activation, Activation::Identity);
     assert_eq!(loaded.policy.layers[0].activation, Activation::Elu);
     assert!(loaded
@@ -79,6 +84,21 @@ fn general_writer_round_trips_any_order_and_values() {
     m.normalisation.obs_std[60] = 3.5;
     m.control.dt_s = 0.002;
     m.reward.value_alphas = vec![1.0, 0.001, 0.5, 0.1];
+    m.reward.scales = vec![0.5, 120.0, 1.0, 0.03];
+    m.reward.gamma = 0.97;
+    let mut metrics = std::collections::BTreeMap::new();
+    metrics.insert("dynamics_val_loss".to_string(), 0.0125);
+    metrics.insert("policy_val_mse".to_string(), 3.5e-4);
+    m.training = Some(TrainingSpec {
+        tool: Some("gaitd-train 0.1.0".into()),
+        created_utc: Some("2025-01-31T12:00:00Z".into()),
+        seed: Some(7),
+        episodes: Some(400),
+        ticks: Some(1_320_000),
+        dagger_rounds: Some(3),
+        notes: Some("flat ground, \"walk_push\" scenarios".into()),
+        metrics,
+    });
     let mut value = d.value.clone();
     value.layers[1].activation = Activation::Tanh;
     m.networks.get_mut("value").unwrap().activations[1] = Activation::Tanh;
@@ -90,9 +110,18 @@ fn general_writer_round_trips_any_order_and_values() {
     assert_eq!(back.policy, d.policy);
     assert_eq!(back.manifest.normalisation, m.normalisation);
     assert_eq!(back.manifest.reward, m.reward);
+    assert_eq!(back.manifest.training, m.training);
     assert_eq!(back.manifest.control.dt_s, 0.002);
     let text = std::fs::read_to_string(dir.join("manifest.toml")).unwrap();
     assert!(text.contains("value_alphas = [1.0, 0.001, 0.5, 0.1]"), "{text}");
+    assert!(
+        text.contains("scales = [0.5, 120.0, 1.0, 0.03]") && text.contains("gamma = 0.97"),
+        "{text}"
+    );
+    assert!(
+        text.contains("[training]") && text.contains("[training.metrics]"),
+        "{text}"
+    );
 }
 
 #[test]

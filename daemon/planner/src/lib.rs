@@ -14,4 +14,5 @@ pub use config::{
 };
 pub use model::{
     monotonic_ns, Costs, Fallback, Model, PlanInput, PlanOutput, PlanTimings, PlannerError, Workspace, D,
+    GAMMA_TOLERANCE,
 };

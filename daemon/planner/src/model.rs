@@ -18,6 +18,8 @@ use crate::config::{Budget, ConfigError, InitMean, Momentum, OutputMode, Planner
 pub const D: usize = A + G;
 /// Dynamics and reward input: the normalised observation and the action.
 const IN: usize = O + A;
+/// Reward terms: the reward net's outputs and the value net's, one return per term.
+const R: usize = gaitd_weights::REWARD_TERMS.len();
 
 #[derive(Debug, thiserror::Error)]
 pub enum PlannerError {
@@ -27,7 +29,16 @@ pub enum PlannerError {
     Network { network: &'static str, source: MlpError },
     #[error("weights: {0}")]
     Weights(String),
+    #[error(
+        "the weights' value network was trained with gamma {weights} (reward.gamma in their manifest) \
+         but planner.gamma is {config}: the terminal value means a return discounted by its own gamma, \
+         so set planner.gamma = {weights} or use weights trained with {config}"
+    )]
+    Gamma { weights: f32, config: f32 },
 }
+
+/// Largest difference between the weights' γ and the planner's that still counts as the same.
+pub const GAMMA_TOLERANCE: f32 = 1e-6;
 
 /// Why a tick's action is the warm-start action instead of the plan's.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -369,6 +380,22 @@ impl Model {
                 .ok_or_else(|| PlannerError::KernelUnavailable(cfg.kernel.clone()))?
         };
         let m = &dreamer.manifest;
+        let reward = &m.reward;
+        // Written so that a NaN γ is refused too.
+        let same_gamma = (reward.gamma - cfg.gamma).abs() <= GAMMA_TOLERANCE;
+        if !same_gamma {
+            return Err(PlannerError::Gamma {
+                weights: reward.gamma,
+                config: cfg.gamma,
+            });
+        }
+        if dreamer.reward.outputs() != R || dreamer.value.outputs() != R {
+            return Err(PlannerError::Weights(format!(
+                "the reward and value nets need one output per reward term ({R}), they have {} and {}",
+                dreamer.reward.outputs(),
+                dreamer.value.outputs()
+            )));
+        }
         let (mean_v, std_v) = (&m.normalisation.obs_mean, &m.normalisation.obs_std);
         if mean_v.len() != O || std_v.len() != O {
             return Err(PlannerError::Weights(format!(
@@ -958,8 +985,9 @@ impl Model {
         }
     }
 
-    /// Adds γ^H·V(n(ô_H)) to candidates `first..first + rows`, a chunk at a time with a
-    /// deadline check before each. False when the deadline stopped it.
+    /// Adds γ^H·Σ_i α_i·V(n(ô_H))_i to candidates `first..first + rows`: the value's per-term
+    /// returns weighed with the running reward's α, so retuning α keeps the two consistent.
+    /// A chunk at a time with a deadline check before each. False when the deadline stopped it.
     fn terminal(&self, ws: &mut Workspace, first: usize, rows: usize, deadline: u64) -> bool {
         let c = &self.cfg;
         let clock = ws.clock;
@@ -980,8 +1008,11 @@ impl Model {
                 .forward(&ws.vin[b * O..], O, e - b, &mut ws.s_value)
             {
                 Ok(v) => {
+                    let al = &c.alphas;
                     for r in b..e {
-                        ws.returns[first + r] += discount * v.row(r - b)[0];
+                        let v = v.row(r - b);
+                        let value = al[0] * v[0] + al[1] * v[1] + al[2] * v[2] + al[3] * v[3];
+                        ws.returns[first + r] += discount * value;
                     }
                 }
                 Err(_) => ws.returns[first + b..first + e].fill(f32::NAN),

@@ -1,7 +1,7 @@
 //! The planner against random weights of the paper's shapes and against hand-made networks
 //! whose optimum is known.
 
-use gaitd_planner::{Fallback, Model, Momentum, OutputMode, PlanInput, PlannerConfig};
+use gaitd_planner::{Fallback, Model, Momentum, OutputMode, PlanInput, PlannerConfig, PlannerError};
 use gaitd_weights::obs::{slot, ACTION_DIM, OBS_DIM};
 use gaitd_weights::{Activation, Dreamer, Layer, Network};
 
@@ -379,7 +379,7 @@ fn linear_dreamer(w: &[f32; ACTION_DIM], c: f32) -> Dreamer {
     };
     d.policy = zero("policy", 30 * OBS_DIM, ACTION_DIM);
     d.dynamics = zero("dynamics", OBS_DIM + ACTION_DIM, OBS_DIM);
-    d.value = zero("value", OBS_DIM, 1);
+    d.value = zero("value", OBS_DIM, 4);
     let mut first = vec![0.0; OBS_DIM + ACTION_DIM];
     first[OBS_DIM..].copy_from_slice(w);
     // Normalisation is identity in random weights, so the gait slot reads θ1 directly.
@@ -473,4 +473,108 @@ fn the_momentum_convention_decides_which_side_beta_weights() {
     assert_eq!(kept, [0.0; ACTION_DIM]);
     let moved = run(&Model::new(&d, cfg(Momentum::NewFit)).unwrap(), 1)[0].0;
     assert!(moved[0] > 0.2, "{moved:?}");
+}
+
+/// Zero policy and dynamics; the reward net always gives `reward` and the value net `value`
+/// (their output biases), in units scaled by `scales`.
+fn constant_dreamer(reward: [f32; 4], value: [f32; 4], scales: [f32; 4]) -> Dreamer {
+    let mut d = linear_dreamer(&[0.0; ACTION_DIM], 0.0);
+    let constant = |name: &str, inputs: usize, out: [f32; 4]| Network {
+        name: name.into(),
+        layers: vec![
+            dense(inputs, 1, vec![0.0; inputs]),
+            Layer {
+                bias: out.to_vec(),
+                ..dense(1, 4, vec![0.0; 4])
+            },
+        ],
+    };
+    d.reward = constant("reward", OBS_DIM + ACTION_DIM, reward);
+    d.value = constant("value", OBS_DIM, value);
+    d.manifest.reward.scales = scales.to_vec();
+    d
+}
+
+/// The best return of one plan: copy 0 of the warm start (zero actions, the previous gait) has
+/// no divergence or gait penalty, so it is the learned return alone and no candidate beats it.
+fn best_return(d: &Dreamer, alphas: [f32; 6]) -> f32 {
+    let cfg = PlannerConfig { alphas, ..small() };
+    let model = Model::new(d, cfg).unwrap();
+    let mut ws = model.workspace();
+    let o = observation();
+    model.push_observation(&mut ws, &o);
+    let out = model.plan(&mut ws, &input(&o));
+    assert_eq!(out.fallback, Fallback::None);
+    out.best_return
+}
+
+#[test]
+fn the_terminal_value_weighs_each_terms_return_with_the_running_alphas() {
+    let (h, gamma) = (small().horizon as i32, small().gamma);
+    let value = [1.0, -2.0, 0.5, 4.0];
+    for scales in [[1.0; 4], [2.0, 0.5, 1.0, 0.25]] {
+        // α weighs the scaled outputs as they are: the scales only document the units.
+        let d = constant_dreamer([0.0; 4], value, scales);
+        for alphas in [
+            [1.0, 1.0, 1.0, 1.0, 0.1, 1.0],
+            [1.0, 0.0, 0.0, 0.0, 0.1, 1.0],
+            [0.0, 3.0, 0.0, 0.5, 0.1, 1.0],
+        ] {
+            let want: f32 = (0..4).map(|i| alphas[i] * value[i]).sum::<f32>() * gamma.powi(h);
+            let got = best_return(&d, alphas);
+            assert!(
+                (got - want).abs() < 1e-5,
+                "α {alphas:?}, scales {scales:?}: best return {got}, want {want}"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_running_reward_and_the_terminal_value_add_up() {
+    let (h, gamma) = (small().horizon as i32, small().gamma);
+    let reward = [0.5, -1.0, 2.0, 1.0];
+    let value = [3.0, 1.0, -1.0, 2.0];
+    let d = constant_dreamer(reward, value, [4.0, 100.0, 0.5, 1.0]);
+    let alphas = [1.0, 0.01, 2.0, 0.0, 0.1, 1.0];
+    let weigh = |t: [f32; 4]| (0..4).map(|i| alphas[i] * t[i]).sum::<f32>();
+    let want: f32 = (0..h).map(|k| gamma.powi(k) * weigh(reward)).sum::<f32>() + gamma.powi(h) * weigh(value);
+    let got = best_return(&d, alphas);
+    assert!((got - want).abs() < 1e-5, "best return {got}, want {want}");
+}
+
+#[test]
+fn weights_trained_with_another_gamma_are_refused_naming_both() {
+    let mut d = gaitd_weights::random(1, &[8]).unwrap();
+    d.manifest.reward.gamma = 0.95;
+    let e = Model::new(&d, small()).err().expect("refused");
+    assert!(
+        matches!(e, PlannerError::Gamma { weights, config } if weights == 0.95 && config == 0.99),
+        "{e:?}"
+    );
+    let m = e.to_string();
+    assert!(
+        m.contains("0.95") && m.contains("0.99") && m.contains("planner.gamma") && m.contains("reward.gamma"),
+        "{m}"
+    );
+    // Matching the config to the weights is accepted; so is a difference within the tolerance.
+    Model::new(
+        &d,
+        PlannerConfig {
+            gamma: 0.95,
+            ..small()
+        },
+    )
+    .unwrap();
+    d.manifest.reward.gamma = 0.99 + 5e-7;
+    Model::new(&d, small()).unwrap();
+}
+
+#[test]
+fn a_value_net_without_one_output_per_term_is_refused() {
+    let mut d = gaitd_weights::random(1, &[8]).unwrap();
+    d.value.layers[1] = dense(8, 1, vec![0.0; 8]);
+    let e = Model::new(&d, small()).err().expect("refused");
+    assert!(matches!(e, PlannerError::Weights(_)), "{e:?}");
+    assert!(e.to_string().contains("they have 4 and 1"), "{e}");
 }

@@ -41,8 +41,8 @@ macro_rules! keys {
 
 /// Every key `Config` reads, with a range of valid values narrowed so that any mix of them is a
 /// valid config when the whole document is written (kp_start ≤ kp, sigma_min ≤ sigma_max,
-/// elites ≤ samples + policy_samples, plan_margin_us under the shortest period); only the modes
-/// that need weights also need `weights`.
+/// elites ≤ samples + policy_samples, plan_margin_us under the shortest period). No key needs
+/// another: a learned mode without `weights` gets the default at start-up.
 pub const KEYS: &[Key] = keys! {
     "" clocking Kind::Choice(&["realtime", "lockstep"]);
     "" rate_hz Kind::F64(10.0, 2000.0);
@@ -152,7 +152,6 @@ pub fn render(entries: &[Entry]) -> Option<(String, Vec<Entry>)> {
 /// Which keys can make `field` the culprit without being `field` themselves (cross-field rules).
 fn causes(field: &str) -> &'static [&'static str] {
     match field {
-        "weights" => &["mode"],
         "stand.kp_start" => &["stand.kp"],
         "plan_margin_us" => &["rate_hz"],
         "planner.elites" => &["planner.samples", "planner.policy_samples", "planner.profile"],
@@ -191,7 +190,8 @@ pub fn names_a_written_key(e: &ConfigError, written: &[Entry]) -> bool {
             .iter()
             .any(|p| message.contains(p.as_str()))
         }),
-        ConfigError::Read { .. } => false,
+        // Start-up errors: from_toml never gives them.
+        ConfigError::Read { .. } | ConfigError::NoWeights { .. } => false,
     }
 }
 
@@ -202,7 +202,6 @@ pub fn check_config_text(text: &str) -> Result<Config, ConfigError> {
         Ok(c) => {
             c.validate().expect("from_toml validates");
             assert!(c.period_ns() > 0);
-            assert!(c.weights.is_some() || !c.mode.needs_weights());
         }
         Err(e) => {
             let msg = e.to_string();

@@ -36,7 +36,8 @@ import jax.numpy as jnp  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
 # Sizes and observation layout (gaitd-weights::obs)
-OBS, ACT, GAIT, HISTORY = 70, 12, 3, 30
+OBS, ACT, GAIT, HISTORY, TERMS = 70, 12, 3, 30, 4
+FORMAT_VERSION = 2
 D = ACT + GAIT
 DT = 1.0 / 330.0
 GRAVITY, ANG_VEL = slice(0, 3), slice(3, 6)
@@ -48,8 +49,9 @@ ACTION, LAST_ACTION = slice(46, 58), slice(58, 70)
 NETWORKS = {
     "policy": [HISTORY * OBS, 256, 128, ACT],
     "dynamics": [OBS + ACT, 256, 128, OBS],
-    "reward": [OBS + ACT, 256, 128, 4],
-    "value": [OBS, 256, 128, 1],
+    "reward": [OBS + ACT, 256, 128, TERMS],
+    # One discounted return per reward term, combined with the planner's alphas.
+    "value": [OBS, 256, 128, TERMS],
 }
 ACTIVATIONS = {
     "identity": lambda x: x,
@@ -86,13 +88,20 @@ PAPER = Config()
 # Weights
 
 
-def load_weights(directory):
-    """Reads DIR/manifest.toml and its safetensors into (arrays pytree, static activations)."""
+def load_weights(directory, gamma):
+    """Reads DIR/manifest.toml and its safetensors into (arrays pytree, static activations).
+    Refuses weights whose value was trained with another discount than `gamma`, as the Rust
+    planner does."""
     directory = pathlib.Path(directory)
     with open(directory / "manifest.toml", "rb") as f:
         manifest = tomllib.load(f)
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"format_version is {manifest.get('format_version')}, this script reads {FORMAT_VERSION}"
+        )
     tensors = load_file(str(directory / manifest["tensors"]))
     norm = manifest["normalisation"]
+    reward = manifest["reward"]
     params = {
         "obs_mean": np.asarray(norm["obs_mean"], np.float32),
         "obs_std": np.asarray(norm["obs_std"], np.float32),
@@ -100,6 +109,8 @@ def load_weights(directory):
     }
     if params["obs_mean"].shape != (OBS,) or params["obs_std"].shape != (OBS,):
         raise ValueError(f"normalisation: obs_mean/obs_std must have {OBS} values")
+    if abs(float(np.float32(reward["gamma"])) - float(np.float32(gamma))) > 1e-6:
+        raise ValueError(f"the value was trained with gamma {reward['gamma']}, the planner uses {gamma}")
     activations = {}
     for net, expected in NETWORKS.items():
         spec = manifest["networks"][net]
@@ -200,7 +211,8 @@ def make_plan(cfg, activations, loop="fori"):
 
         def terminal(pred, g, a_last, a_last2):
             x = ground(pred, H, g, a_last, a_last2)
-            return mlp(params["value"], activations["value"], norm(x))[:, 0]
+            # One return per reward term, weighed with the running reward's alphas.
+            return mlp(params["value"], activations["value"], norm(x)) @ alpha_r
 
         # 1. Warm start: MPI policy copies through the dynamics; copy 0 is noise-free.
         key, k_pi = jax.random.split(key)
@@ -357,7 +369,11 @@ def main():
     if args.plans < 1 or args.warmup < 0:
         ap.error("--plans must be >= 1 and --warmup >= 0")
 
-    params_np, activations = load_weights(args.weights)
+    try:
+        params_np, activations = load_weights(args.weights, cfg.gamma)
+    except (ValueError, KeyError) as e:
+        print(f"planner_jax: weights {args.weights}: {e}", file=sys.stderr)
+        sys.exit(2)
     params = jax.device_put(params_np)
     inputs = jax.device_put(make_inputs(params_np, cfg))
     plan = make_plan(cfg, activations, loop=args.loop)

@@ -1,6 +1,10 @@
 //! `gaitd-demo`: starts `gaitd-sim` and `gaitd` as separate real-time processes, watches the
 //! simulator-truth and telemetry channels like an external observer, stops both and prints
-//! one summary. Exits non-zero if the robot did not stand within tolerance.
+//! one summary. By default the robot stands up, then WALKs with the trained weights in `mppi`
+//! mode (realtime profile) on a speed ramp 0 → 1.5 m/s, and the demo prints per second the
+//! commanded and actual speed, the gait vector the planner chose, the mean power, and the cost
+//! of transport over the walk. Exits non-zero on a fall (or, with `--mode stand`, if the robot
+//! did not stand within tolerance).
 
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitCode, Stdio};
@@ -18,7 +22,7 @@ use gaitd_schema::{SimTruth, Telemetry, Validate};
 )]
 struct Cli {
     /// Simulated (= wall-clock) seconds to run.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 20.0)]
     duration: f64,
     /// Window at the end of the run over which the stand is judged, s.
     #[arg(long, default_value_t = 5.0)]
@@ -26,7 +30,8 @@ struct Cli {
     /// Allowed deviation of the trunk height from the daemon's target, m.
     #[arg(long, default_value_t = 0.01)]
     tolerance: f64,
-    /// Daemon config (TOML); the stand height target is read from it.
+    /// Daemon config (TOML); the stand height target is read from it. Default in mppi mode:
+    /// tools/demo/mppi-trained.toml (the planner held close to the trained clone).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Simulator scenario (TOML).
@@ -35,6 +40,71 @@ struct Cli {
     /// Where gaitd and gaitd-sim are (default: next to this binary).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
+    /// The daemon's mode: mppi, policy or stand (stand: no WALK, the stand is judged).
+    #[arg(long, default_value = "mppi", value_parser = ["mppi", "policy", "stand"])]
+    mode: String,
+    /// Weights directory (default: the daemon's, the committed weights/trained).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Planner profile for mppi: realtime or paper.
+    #[arg(long, default_value = "realtime")]
+    profile: String,
+    /// WALK starts at this time (after the stand-up), s.
+    #[arg(long, default_value_t = 4.0)]
+    walk_at: f64,
+    /// The forward-speed command rises linearly from 0 to this, m/s.
+    #[arg(long, default_value_t = 1.5)]
+    ramp_to: f64,
+    /// Over this long, s; then it holds.
+    #[arg(long, default_value_t = 12.0)]
+    ramp_s: f64,
+    /// The gait the walk starts with (θ1, θ2, θ3) and its frequency; the planner adapts it.
+    #[arg(long, value_delimiter = ',', default_value = "0.5,0,0")]
+    gait: Vec<f32>,
+    #[arg(long, default_value_t = 3.0)]
+    gait_freq: f32,
+    /// Simulator and daemon in lockstep instead of real time (one tick per command, as fast
+    /// as the plans allow: the paper profile's 40–60 ms plans).
+    #[arg(long)]
+    lockstep: bool,
+}
+
+/// The walk's scenario: lying start, stand, then WALK on the ramp (0.1 s steps).
+fn ramp_scenario(cli: &Cli) -> String {
+    use std::fmt::Write as _;
+    let mut s = format!(
+        "duration_s = {}\nseed = 3\ninitial_pose = \"lying\"\n\n[[commands]]\nt = 0.0\nmode = \"stand\"\n",
+        cli.duration
+    );
+    let steps = (cli.ramp_s / 0.1).ceil().max(1.0) as usize;
+    for k in 0..=steps {
+        let t = cli.walk_at + k as f64 * 0.1;
+        if t >= cli.duration {
+            break;
+        }
+        let v = cli.ramp_to * (k as f64 / steps as f64);
+        let _ = write!(s, "\n[[commands]]\nt = {t:.3}\nmode = \"walk\"\nvx = {v:.4}\n");
+        // mppi: only the first point forces the gait; from then on the planner chooses it.
+        if k == 0 || cli.mode != "mppi" {
+            let g = &cli.gait;
+            let _ = writeln!(
+                s,
+                "gait = [{}, {}, {}]\ngait_freq_hz = {}",
+                g[0], g[1], g[2], cli.gait_freq
+            );
+        }
+    }
+    s
+}
+
+/// The commanded forward speed at `t`.
+fn commanded(cli: &Cli, t: f64) -> f64 {
+    if t < cli.walk_at {
+        return 0.0;
+    }
+    let steps = (cli.ramp_s / 0.1).ceil().max(1.0);
+    let k = ((t - cli.walk_at) / 0.1).floor().min(steps);
+    cli.ramp_to * k / steps
 }
 
 struct Reaped(Option<Child>);
@@ -72,11 +142,32 @@ fn run() -> Result<bool> {
     if !(cli.duration.is_finite() && cli.duration > cli.window && cli.window > 0.0) {
         bail!("--duration must be longer than --window (both positive seconds)");
     }
+    let mut cli = cli;
+    if cli.config.is_none() && cli.mode == "mppi" {
+        let c = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("mppi-trained.toml");
+        cli.config = c.exists().then_some(c);
+    }
     let cfg = match &cli.config {
         Some(p) => gaitd::config::Config::from_file(p)?,
         None => gaitd::config::Config::default(),
     };
     let target = cfg.stand.height_m as f64;
+    let walking = cli.mode != "stand";
+    if walking {
+        if cli.gait.len() != 3 || !cli.gait.iter().all(|g| g.is_finite() && (0.0..1.0).contains(g)) {
+            bail!("--gait takes three values in [0, 1)");
+        }
+        if !(cli.walk_at.is_finite() && cli.walk_at > 0.0 && cli.walk_at + 1.0 < cli.duration) {
+            bail!("--walk-at must be > 0 and at least 1 s before --duration");
+        }
+        if !(cli.ramp_to.is_finite()
+            && (0.0..=2.5).contains(&cli.ramp_to)
+            && cli.ramp_s.is_finite()
+            && cli.ramp_s > 0.0)
+        {
+            bail!("--ramp-to must be in [0, 2.5] m/s and --ramp-s > 0");
+        }
+    }
     let bin_dir = match &cli.bin_dir {
         Some(d) => d.clone(),
         None => std::env::current_exe()?
@@ -91,7 +182,16 @@ fn run() -> Result<bool> {
     let telemetry_sub = ipc.subscriber::<Telemetry>()?;
 
     let mut daemon_cmd = Command::new(bin_dir.join("gaitd"));
-    daemon_cmd.args(["--prefix", &prefix]);
+    daemon_cmd.args(["--prefix", &prefix, "--mode", &cli.mode]);
+    if cli.lockstep {
+        daemon_cmd.arg("--lockstep");
+    }
+    if cli.mode == "mppi" {
+        daemon_cmd.args(["--profile", &cli.profile]);
+    }
+    if let Some(w) = &cli.weights {
+        daemon_cmd.arg("--weights").arg(w);
+    }
     if let Some(c) = &cli.config {
         daemon_cmd.arg("--config").arg(c);
     }
@@ -103,8 +203,16 @@ fn run() -> Result<bool> {
     ));
     let mut sim_cmd = Command::new(bin_dir.join("gaitd-sim"));
     sim_cmd.args(["--prefix", &prefix, "--duration", &cli.duration.to_string()]);
+    if cli.lockstep {
+        sim_cmd.arg("--lockstep");
+    }
+    let generated = std::env::temp_dir().join(format!("{prefix}.toml"));
     if let Some(s) = &cli.scenario {
         sim_cmd.arg("--scenario").arg(s);
+    } else if walking {
+        std::fs::write(&generated, ramp_scenario(&cli))
+            .with_context(|| format!("{}", generated.display()))?;
+        sim_cmd.arg("--scenario").arg(&generated);
     }
     let mut sim = Reaped(Some(
         sim_cmd
@@ -113,17 +221,33 @@ fn run() -> Result<bool> {
             .context("starting gaitd-sim")?,
     ));
     println!(
-        "gaitd-demo: simulator and daemon running in real time for {} s (prefix {prefix})",
+        "gaitd-demo: simulator and daemon running {} for {} s of simulated time (prefix {prefix})",
+        if cli.lockstep {
+            "in lockstep"
+        } else {
+            "in real time"
+        },
         cli.duration
     );
 
-    let mut truth: Vec<(f64, f64, u32)> = Vec::with_capacity(8192);
+    // (sim time, trunk height, fallen, forward speed in the heading frame, power).
+    let mut truth: Vec<(f64, f64, u32, f64, f64)> = Vec::with_capacity(16384);
     let mut telemetry: Vec<Telemetry> = Vec::with_capacity(8192);
-    let give_up = Instant::now() + Duration::from_secs_f64(cli.duration + 30.0);
+    // Lockstep runs as fast as the plans allow: up to 0.2 s of wall time per tick.
+    let wall = if cli.lockstep {
+        cli.duration * 330.0 * 0.2
+    } else {
+        cli.duration
+    };
+    let give_up = Instant::now() + Duration::from_secs_f64(wall + 30.0);
     let sim_status = loop {
         while let Some(t) = truth_sub.try_recv()? {
             if t.validate().is_ok() {
-                truth.push((t.sim_time_s, t.base_pos[2], t.fallen));
+                let [w, x, y, z] = t.base_quat;
+                let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+                let v = t.base_lin_vel_world;
+                let vx = yaw.cos() * v[0] + yaw.sin() * v[1];
+                truth.push((t.sim_time_s, t.base_pos[2], t.fallen, vx, t.power_w));
             }
         }
         while let Some(t) = telemetry_sub.try_recv()? {
@@ -144,6 +268,7 @@ fn run() -> Result<bool> {
     unsafe { libc::kill(d.id() as i32, libc::SIGTERM) };
     let daemon_out = d.wait_with_output()?;
     let sim_out = sim.0.take().unwrap().wait_with_output()?;
+    let _ = std::fs::remove_file(&generated);
     print!("\n{}", String::from_utf8_lossy(&sim_out.stdout));
     print!("{}", String::from_utf8_lossy(&daemon_out.stdout));
     if !sim_status.success() || !daemon_out.status.success() {
@@ -211,6 +336,15 @@ fn run() -> Result<bool> {
             percentile(v, 1.0)
         );
     }
+    if walking {
+        return Ok(walk_report(
+            &cli,
+            &truth,
+            &telemetry,
+            cfg.robot_mass_kg as f64,
+            fallen,
+        ));
+    }
     let ok = !window.is_empty()
         && !fallen
         && (min - target).abs() <= cli.tolerance
@@ -222,4 +356,109 @@ fn run() -> Result<bool> {
         if ok { "PASS" } else { "FAIL" }
     );
     Ok(ok)
+}
+
+/// Per second of the walk: commanded and actual speed, the gait vector in force (the
+/// planner's choice in mppi), mean power; then the CoT over the walk. True if it stayed up.
+fn walk_report(
+    cli: &Cli,
+    truth: &[(f64, f64, u32, f64, f64)],
+    telemetry: &[Telemetry],
+    mass: f64,
+    fallen: bool,
+) -> bool {
+    use gaitd_schema::controller_state::WALKING;
+    let first_walk = telemetry.iter().position(|t| t.controller_state == WALKING);
+    println!(
+        "\n  walk ({} mode{}): per second",
+        cli.mode,
+        if cli.mode == "mppi" {
+            format!(", {} profile", cli.profile)
+        } else {
+            String::new()
+        }
+    );
+    println!(
+        "  {:>5} {:>9} {:>9} {:>22} {:>7} {:>9}",
+        "t (s)", "cmd m/s", "vx m/s", "gait θ1 θ2 θ3", "f (Hz)", "power W"
+    );
+    let end = truth.last().map_or(0.0, |t| t.0);
+    let (mut e_sum, mut v_sum, mut n) = (0.0, 0.0, 0usize);
+    let mut sec = cli.walk_at.floor() as usize;
+    while (sec as f64) < end {
+        let (a, b) = (sec as f64, sec as f64 + 1.0);
+        let rows: Vec<_> = truth.iter().filter(|t| t.0 >= a && t.0 < b).collect();
+        if rows.is_empty() {
+            sec += 1;
+            continue;
+        }
+        let k = rows.len() as f64;
+        let vx = rows.iter().map(|t| t.3).sum::<f64>() / k;
+        let p = rows.iter().map(|t| t.4).sum::<f64>() / k;
+        if a >= cli.walk_at {
+            e_sum += rows.iter().map(|t| t.4).sum::<f64>();
+            v_sum += rows.iter().map(|t| t.3).sum::<f64>();
+            n += rows.len();
+        }
+        // Telemetry ticks of this second, counted from the first WALKING tick.
+        let gait = first_walk.and_then(|f| {
+            let from = f + ((a - cli.walk_at).max(0.0) * 330.0) as usize;
+            let tl: Vec<&Telemetry> = telemetry
+                .iter()
+                .skip(from)
+                .take(330)
+                .filter(|t| t.controller_state == WALKING)
+                .collect();
+            (!tl.is_empty()).then(|| {
+                let m = tl.len() as f32;
+                // Phase offsets live on the circle (0.98 is next to 0.02): their circular mean.
+                let g: [f32; 4] = std::array::from_fn(|i| {
+                    if i < 3 {
+                        let tau = std::f32::consts::TAU;
+                        let (s, c) = tl.iter().fold((0.0, 0.0), |(s, c), t| {
+                            (s + (tau * t.gait[i]).sin(), c + (tau * t.gait[i]).cos())
+                        });
+                        // Rounded for printing: 0.999 shows as 0.00, not 1.00.
+                        let r = ((s.atan2(c) / tau).rem_euclid(1.0) * 100.0).round() / 100.0;
+                        if r >= 1.0 {
+                            r - 1.0
+                        } else {
+                            r
+                        }
+                    } else {
+                        tl.iter().map(|t| t.gait_freq_hz).sum::<f32>() / m
+                    }
+                });
+                g
+            })
+        });
+        let g = gait.map_or("—".to_string(), |g| {
+            format!("{:.2} {:.2} {:.2}  {:>5.2}", g[0], g[1], g[2], g[3])
+        });
+        println!(
+            "  {:>5.0} {:>9.2} {:>9.2} {:>30} {:>9.1}",
+            a,
+            commanded(cli, a + 0.5),
+            vx,
+            g,
+            p
+        );
+        sec += 1;
+    }
+    let fell_at = truth.iter().find(|t| t.2 != 0).map(|t| t.0);
+    if n > 0 {
+        let (p, v) = (e_sum / n as f64, v_sum / n as f64);
+        let cot = if v > 0.05 {
+            format!("{:.2}", p / (mass * 9.81 * v))
+        } else {
+            "—".into()
+        };
+        println!("  over the walk: mean speed {v:.2} m/s, mean power {p:.1} W, cost of transport {cot} (mass {mass:.2} kg)");
+    }
+    match fell_at {
+        Some(t) => println!("  FAIL: the robot fell at {t:.2} s"),
+        None if fallen => println!("  FAIL: the robot fell"),
+        None => println!("  PASS: the robot stayed up"),
+    }
+    fell_at.is_none() && !fallen
 }

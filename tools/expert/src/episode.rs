@@ -1,14 +1,21 @@
 //! One expert episode on an in-process simulator, and many of them on all cores. An episode:
 //! stand for `stand_s`, walk with the command (the expert ramps it at its acceleration limit),
 //! settle, then measure tracking errors and the cost of transport over the window.
+//!
+//! The expert always runs and labels every tick; what drives the robot is the expert itself,
+//! or (DAgger) a [`Learner`] choosing the executed action, optionally with action noise.
 
 use std::sync::Arc;
 
 use gaitd_schema::{go1::TORQUE_LIMIT, LowState, Message, SimTruth, NUM_JOINTS};
 use gaitd_sim::env::{EnvConfig, Go1Env, InitialPose};
-use gaitd_sim::model::{Go1Model, PhysicsParams};
+use gaitd_sim::model::{
+    Go1Model, PhysicsParams, BUILTIN_JOINT_ARMATURE, BUILTIN_JOINT_DAMPING, BUILTIN_JOINT_FRICTIONLOSS,
+};
+use rand_xoshiro::rand_core::SeedableRng;
+use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::action_space::ActionSpace;
 use crate::expert::{Command, Expert, ExpertConfig, Observation, Output};
@@ -19,14 +26,69 @@ use crate::mpc::GRAVITY;
 pub const FALL_HEIGHT_M: f64 = 0.12;
 pub const FALL_TILT_RAD: f64 = 1.0;
 
-/// A push on the trunk.
+/// What a push's `at_s` counts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PushClock {
+    /// The start of the measurement window (evaluation: the window moves with the ramp).
+    #[default]
+    Window,
+    /// The start of the episode (data generation, whose episodes have no window).
+    Episode,
+}
+
+/// A push on the trunk's centre of mass.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Push {
-    /// Time since the start of the window, s.
+    /// Start time, s, counted from `clock`'s origin.
     pub at_s: f64,
+    /// World frame, N.
     pub force: [f64; 3],
     pub duration_s: f64,
+    pub clock: PushClock,
 }
+
+/// The robot's physical parameters beyond the ground (domain randomisation). The default is
+/// the built-in model's nominal robot.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelParams {
+    /// Leg-joint viscous damping, N·m·s/rad.
+    pub joint_damping: f64,
+    /// Leg-joint dry friction, N·m.
+    pub joint_frictionloss: f64,
+    /// Rotor armature, kg·m².
+    pub joint_armature: f64,
+    /// Multiplies every robot body's mass and inertia.
+    pub mass_scale: f64,
+    /// Multiplies the motor torque and its limit.
+    pub motor_strength: f64,
+}
+
+impl Default for ModelParams {
+    fn default() -> Self {
+        ModelParams {
+            joint_damping: BUILTIN_JOINT_DAMPING,
+            joint_frictionloss: BUILTIN_JOINT_FRICTIONLOSS,
+            joint_armature: BUILTIN_JOINT_ARMATURE,
+            mass_scale: 1.0,
+            motor_strength: 1.0,
+        }
+    }
+}
+
+/// Names of the per-episode domain values, in the order of [`EpisodeSpec::domain`] (and of the
+/// dataset's `domain` field).
+pub const DOMAIN_FIELDS: [&str; 8] = [
+    "ground_friction",
+    "payload_kg",
+    "latency_s",
+    "joint_damping",
+    "joint_frictionloss",
+    "joint_armature",
+    "mass_scale",
+    "motor_strength",
+];
 
 /// A change of command during an episode.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -59,13 +121,19 @@ pub struct EpisodeSpec {
     pub window_s: f64,
     pub ground_friction: f64,
     pub payload_kg: f64,
+    /// The simulated robot's parameters (the truth; the expert is not told them).
+    pub model: ModelParams,
     pub pushes: Vec<Push>,
     /// Later commands, in time order (data generation); errors are measured against the
     /// command in force.
     pub segments: Vec<Segment>,
+    /// Seeds the initial joint perturbation and the action noise.
     pub seed: u64,
     pub latency_s: f64,
     pub drive: Drive,
+    /// Standard deviation of Gaussian noise added to the executed action, action units (the
+    /// expert keeps labelling and correcting). Needs `Drive::ActionSpace`.
+    pub action_noise_std: f64,
     /// The action space the torque-reproduction statistics are measured in (and the one
     /// `Drive::ActionSpace` sends).
     pub action_space: ActionSpace,
@@ -88,11 +156,13 @@ impl EpisodeSpec {
             window_s,
             ground_friction: PhysicsParams::default().ground_friction,
             payload_kg: 0.0,
+            model: ModelParams::default(),
             pushes: Vec::new(),
             segments: Vec::new(),
             seed: 0,
             latency_s: 0.0,
             drive: Drive::Torque,
+            action_noise_std: 0.0,
             action_space: ActionSpace::default(),
             expert,
         }
@@ -106,6 +176,35 @@ impl EpisodeSpec {
     pub fn set_expert(&mut self, expert: ExpertConfig) {
         self.ramp_s = Self::ramp_for(self.speed, &expert);
         self.expert = expert;
+    }
+
+    /// The episode's domain values, in [`DOMAIN_FIELDS`] order.
+    pub fn domain(&self) -> [f64; DOMAIN_FIELDS.len()] {
+        let m = &self.model;
+        [
+            self.ground_friction,
+            self.payload_kg,
+            self.latency_s,
+            m.joint_damping,
+            m.joint_frictionloss,
+            m.joint_armature,
+            m.mass_scale,
+            m.motor_strength,
+        ]
+    }
+
+    /// The simulator's physics parameters of this episode.
+    pub fn physics_params(&self) -> PhysicsParams {
+        PhysicsParams {
+            ground_friction: self.ground_friction,
+            payload_kg: self.payload_kg,
+            joint_damping: Some(self.model.joint_damping),
+            joint_frictionloss: Some(self.model.joint_frictionloss),
+            joint_armature: Some(self.model.joint_armature),
+            mass_scale: self.model.mass_scale,
+            motor_strength: self.model.motor_strength,
+            ..PhysicsParams::default()
+        }
     }
 }
 
@@ -132,6 +231,8 @@ pub struct EpisodeResult {
     /// Fraction of action values at the clip.
     pub action_clip_frac: f64,
     pub sim_s: f64,
+    /// Control ticks run (commands sent).
+    pub ticks: u64,
     /// Control ticks inside the window (0: it fell before the window began).
     pub window_ticks: u64,
 }
@@ -157,7 +258,7 @@ fn tilted(t: &SimTruth) -> bool {
     cz < FALL_TILT_RAD.cos() || !w.is_finite()
 }
 
-/// What a tick hook sees.
+/// What a tick hook (and a [`Learner`]) sees.
 pub struct Tick<'a> {
     /// Time since the start of the episode, s.
     pub t: f64,
@@ -166,15 +267,49 @@ pub struct Tick<'a> {
     pub obs: &'a Observation,
     pub command: &'a Command,
     pub out: &'a Output,
-    /// The expert's torque in the learning action space.
+    /// The expert's torque in the learning action space: the label.
     pub action: &'a [f64; NUM_JOINTS],
+    /// The action sent this tick (the learner's or the expert's, plus noise, clipped). While a
+    /// learner is being asked it is not chosen yet and equals `prev_executed`.
+    pub executed: &'a [f64; NUM_JOINTS],
+    /// The action sent on the previous tick (zeros before the first).
+    pub prev_executed: &'a [f64; NUM_JOINTS],
+    /// Push force applied from the start of this tick's physics (world frame, N).
+    pub push: [f64; 3],
 }
 
-/// Per-tick hook (data generation, traces).
+/// Per-tick hook (data generation, traces); called once the executed action is known.
 pub type TickHook<'a> = &'a mut dyn FnMut(&Tick);
 
-/// Runs one episode. `hook`, if given, sees every tick (for data generation).
-pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<EpisodeResult, String> {
+/// Chooses the executed action (learning action space) from what the tick shows; the expert's
+/// label is `tick.action`. Created per episode, so it need not be `Send`.
+pub trait Learner {
+    fn act(&mut self, tick: &Tick) -> [f64; NUM_JOINTS];
+}
+
+impl<F: FnMut(&Tick) -> [f64; NUM_JOINTS]> Learner for F {
+    fn act(&mut self, tick: &Tick) -> [f64; NUM_JOINTS] {
+        self(tick)
+    }
+}
+
+/// Seeds the action noise apart from the initial-pose perturbation of the same seed.
+const NOISE_SALT: u64 = 0x6e6f_6973_655f_6163;
+
+/// A standard normal sample (Box–Muller).
+fn gaussian(rng: &mut Xoshiro256PlusPlus) -> f64 {
+    let u1 = 1.0 - crate::uniform(rng, 0.0, 1.0);
+    let u2 = crate::uniform(rng, 0.0, 1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// Runs one episode driven by the expert. `hook`, if given, sees every tick (for data
+/// generation).
+pub fn run_episode(spec: &EpisodeSpec, hook: Option<TickHook>) -> Result<EpisodeResult, String> {
+    run_episode_driven(spec, hook, None)
+}
+
+fn validate(spec: &EpisodeSpec, learner: bool) -> Result<(), String> {
     spec.gait.validate()?;
     spec.action_space.validate()?;
     for s in &spec.segments {
@@ -183,12 +318,37 @@ pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<Epi
             return Err(format!("segment {s:?} must be finite"));
         }
     }
-    let params = PhysicsParams {
-        ground_friction: spec.ground_friction,
-        payload_kg: spec.payload_kg,
-        ..PhysicsParams::default()
-    };
-    let model = Arc::new(Go1Model::builtin(&params).map_err(|e| e.to_string())?);
+    for p in &spec.pushes {
+        let finite = p.force.iter().all(|f| f.is_finite());
+        if !(p.at_s.is_finite() && p.at_s >= 0.0 && finite && p.duration_s.is_finite() && p.duration_s > 0.0)
+        {
+            return Err(format!(
+                "push {p:?}: at_s must be >= 0, the force finite and the duration > 0"
+            ));
+        }
+    }
+    if !(spec.action_noise_std.is_finite() && spec.action_noise_std >= 0.0) {
+        return Err(format!(
+            "action_noise_std {} must be finite and >= 0",
+            spec.action_noise_std
+        ));
+    }
+    if spec.drive == Drive::Torque && (learner || spec.action_noise_std > 0.0) {
+        return Err("a learner or action noise needs Drive::ActionSpace".into());
+    }
+    Ok(())
+}
+
+/// Runs one episode; with `learner`, it chooses the executed action every tick while the expert
+/// keeps running and labelling (`Tick::action`). The executed action (with the spec's noise)
+/// is clipped to the action space before it is sent. A fall ends the episode.
+pub fn run_episode_driven(
+    spec: &EpisodeSpec,
+    mut hook: Option<TickHook>,
+    mut learner: Option<&mut dyn Learner>,
+) -> Result<EpisodeResult, String> {
+    validate(spec, learner.is_some())?;
+    let model = Arc::new(Go1Model::builtin(&spec.physics_params()).map_err(|e| e.to_string())?);
     let mass = model.total_mass();
     let mut env = Go1Env::new(
         model,
@@ -200,11 +360,15 @@ pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<Epi
         },
     );
     let dt = env.control_dt();
+    // The expert keeps its configured (nominal) model knowledge, stance_damping_comp included:
+    // spec.model is the simulated truth, which a real controller does not know.
     let mut expert = Expert::new(spec.expert.clone(), dt, spec.gait)?;
     let stand_s = spec.expert.stand_s;
     let window_start = stand_s + spec.ramp_s;
     let end = window_start + spec.window_s;
     let ticks = (end / dt).round() as u64;
+    let space = &spec.action_space;
+    let mut noise = Xoshiro256PlusPlus::seed_from_u64(spec.seed ^ NOISE_SALT);
 
     let mut state = LowState::empty(0);
     let mut truth = SimTruth::empty(0);
@@ -212,8 +376,9 @@ pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<Epi
     let (mut n_win, mut sum_vx, mut sum_vx_err, mut sum_vy, mut sum_yaw) = (0u64, 0.0, 0.0, 0.0, 0.0);
     let (mut rep_sq, mut tau_sq, mut rep_n) = (0.0, 0.0, 0u64);
     let (mut clipped, mut actions) = (0u64, 0u64);
-    let mut next_push = 0;
+    let mut pushed = vec![false; spec.pushes.len()];
     let mut windowed = false;
+    let mut prev_executed = [0.0; NUM_JOINTS];
     let mut cmd = Command {
         vx: spec.speed,
         vy: 0.0,
@@ -251,38 +416,62 @@ pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<Epi
             sum_vx_err += (vx - cmd.vx).abs();
             sum_vy += vy.abs();
             sum_yaw += (truth.base_ang_vel_body[2] - cmd.yaw_rate).abs();
-            while next_push < spec.pushes.len() && t - window_start >= spec.pushes[next_push].at_s {
-                let p = spec.pushes[next_push];
+        }
+        for (p, done) in spec.pushes.iter().zip(&mut pushed) {
+            let due = match p.clock {
+                PushClock::Window => windowed && t - window_start >= p.at_s,
+                PushClock::Episode => t >= p.at_s,
+            };
+            if due && !*done {
                 env.apply_push(p.force, p.duration_s);
-                next_push += 1;
+                *done = true;
             }
         }
         let obs = Observation::from_messages(&state, &truth);
         let out = expert.step(&obs, &cmd);
-        let action = spec.action_space.from_torque(&obs.q, &obs.dq, &out.tau);
-        clipped += action
-            .iter()
-            .filter(|a| a.abs() >= spec.action_space.clip)
-            .count() as u64;
+        let action = space.from_torque(&obs.q, &obs.dq, &out.tau);
+        clipped += action.iter().filter(|a| a.abs() >= space.clip).count() as u64;
         actions += NUM_JOINTS as u64;
+        let push = env.push_force();
+        let tick_view = |executed| Tick {
+            t,
+            state: &state,
+            truth: &truth,
+            obs: &obs,
+            command: &cmd,
+            out: &out,
+            action: &action,
+            executed,
+            prev_executed: &prev_executed,
+            push,
+        };
+        let mut executed = match learner.as_deref_mut() {
+            Some(l) => l.act(&tick_view(&prev_executed)),
+            None => action,
+        };
+        if spec.action_noise_std > 0.0 {
+            for a in &mut executed {
+                *a += spec.action_noise_std * gaussian(&mut noise);
+            }
+        }
+        for a in &mut executed {
+            // A non-finite action means the nominal pose, as `ActionSpace::target` sends it.
+            *a = if a.is_finite() {
+                a.clamp(-space.clip, space.clip)
+            } else {
+                0.0
+            };
+        }
         if let Some(h) = hook.as_mut() {
-            h(&Tick {
-                t,
-                state: &state,
-                truth: &truth,
-                obs: &obs,
-                command: &cmd,
-                out: &out,
-                action: &action,
-            });
+            h(&tick_view(&executed));
         }
         match &spec.drive {
             Drive::Torque => env.set_command(&out.cmd),
-            Drive::ActionSpace => env.set_command(&spec.action_space.command(&action)),
+            Drive::ActionSpace => env.set_command(&space.command(&executed)),
         }
         for _ in 0..env.substeps() {
             let (q, dq) = (env.joint_q(), env.joint_dq());
-            let pd = spec.action_space.torque(&action, &q, &dq);
+            let pd = space.torque(&action, &q, &dq);
             for (j, (&want, &got)) in out.tau.iter().zip(&pd).enumerate() {
                 let e = clamp_tau(j, want);
                 rep_sq += (clamp_tau(j, got) - e).powi(2);
@@ -291,6 +480,8 @@ pub fn run_episode(spec: &EpisodeSpec, mut hook: Option<TickHook>) -> Result<Epi
             rep_n += NUM_JOINTS as u64;
             env.step_substep();
         }
+        prev_executed = executed;
+        r.ticks += 1;
     }
     r.sim_s = env.time();
     r.window_ticks = n_win;

@@ -6,7 +6,7 @@ use rand_xoshiro::rand_core::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
 
-use crate::episode::{run_many, Drive, EpisodeResult, EpisodeSpec, Push};
+use crate::episode::{run_many, Drive, EpisodeResult, EpisodeSpec, Push, PushClock};
 use crate::expert::ExpertConfig;
 use crate::gait::Gait;
 use crate::uniform;
@@ -148,6 +148,7 @@ fn robust_jobs(size: &EvalSize, seed: u64) -> Vec<Job> {
                     at_s: 1.0 + (size.robust_window_s - 3.0).max(0.0) * uniform(&mut rng, 0.0, 1.0),
                     force: [0.0, dir * impulse / duration, 0.0],
                     duration_s: duration,
+                    clock: PushClock::Window,
                 });
                 spec.seed = k as u64;
                 jobs.push(job("robust_push", name, spec, impulse));

@@ -46,8 +46,10 @@ pub struct ExpertConfig {
     /// measured values (m, rad): integral action on velocity without wind-up.
     pub max_position_error: f64,
     pub max_yaw_error: f64,
-    /// Stance legs add this times the joint speed, cancelling the joints' viscous damping
-    /// (the project's MJCF has 1 N·m·s/rad), which otherwise brakes the body at speed.
+    /// Stance legs add this times the joint speed, cancelling the joints' viscous damping,
+    /// which otherwise brakes the body at speed. It is the NOMINAL damping (default: the
+    /// built-in MJCF's, `gaitd_sim::model::BUILTIN_JOINT_DAMPING`), what a real controller can
+    /// know; episodes with randomised damping never change it.
     pub stance_damping_comp: f64,
     /// Footholds sit this far outside the hip joint (m; the thigh offset puts the foot 0.08
     /// outside). A gait whose same-side legs move together (pace) narrows it by
@@ -74,7 +76,7 @@ impl Default for ExpertConfig {
             com_offset: [0.0, 0.0, 0.0],
             max_position_error: 0.3,
             max_yaw_error: 0.2,
-            stance_damping_comp: 1.0,
+            stance_damping_comp: gaitd_sim::model::BUILTIN_JOINT_DAMPING,
             foot_lateral_offset: 0.08,
             pace_narrowing: 0.06,
         }

@@ -243,7 +243,7 @@ pub fn markdown(rows: &[Row], command: &str) -> String {
     s
 }
 
-fn register_font() -> Result<(), String> {
+pub fn register_font() -> Result<(), String> {
     let path = FONT_PATHS
         .iter()
         .find(|p| Path::new(p).exists())

@@ -1,6 +1,10 @@
 //! Data generation writes complete, self-describing shards.
 
-use gaitd_expert::collect::{collect, read_manifest, CollectSize, FIELDS};
+use gaitd_expert::collect::{
+    collect, collect_opts, collect_with, read_manifest, CollectOptions, CollectSize, DomainRanges,
+    DOMAIN_WIDTH, FIELDS,
+};
+use gaitd_expert::episode::{Learner, Tick};
 use gaitd_expert::ExpertConfig;
 use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
@@ -111,4 +115,121 @@ fn bad_sizes_are_refused_before_anything_is_written() {
         .unwrap_err()
         .contains("episode length"));
     assert!(!dir.exists());
+}
+
+fn f32s(st: &SafeTensors, n: &str) -> Vec<f32> {
+    st.tensor(n)
+        .unwrap()
+        .data()
+        .chunks(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+/// Returns the expert's label plus a constant: executed and label differ by it.
+struct Offset(f64);
+
+impl Learner for Offset {
+    fn act(&mut self, tick: &Tick) -> [f64; 12] {
+        tick.action.map(|a| a + self.0)
+    }
+}
+
+#[test]
+fn a_learner_drives_while_the_expert_labels_and_the_domain_is_recorded() {
+    let dir = scratch("dagger");
+    let size = CollectSize {
+        episodes: 2,
+        episode_s: 2.0,
+        episodes_per_shard: 2,
+        segment_s: 0.6,
+    };
+    // Episode 0: the learner; episode 1: the expert.
+    let make = |i: usize| -> Option<Box<dyn Learner>> {
+        (i == 0).then(|| Box::new(Offset(0.5)) as Box<dyn Learner>)
+    };
+    let m = collect_with(&dir, &size, 9, &ExpertConfig::default(), &make, 0.0).unwrap();
+    assert_eq!(m.format, "gaitd-expert-dataset/2");
+    assert_eq!(m.drive, "action_space");
+    assert_eq!(m.domain_fields.len(), DOMAIN_WIDTH);
+    assert_eq!(m.episode_info.len(), 2);
+    assert!(m.episode_info[0].learner && !m.episode_info[1].learner);
+    let bytes = std::fs::read(dir.join(&m.shards[0].file)).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let (action, executed, domain) = (f32s(&st, "action"), f32s(&st, "executed"), f32s(&st, "domain"));
+    let episode: Vec<i32> = st
+        .tensor("episode")
+        .unwrap()
+        .data()
+        .chunks(4)
+        .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    let clip = m.action_space.clip as f32;
+    let (mut offset, mut same) = (0, 0);
+    for (t, &e) in episode.iter().enumerate() {
+        let info = &m.episode_info[e as usize];
+        // The domain is the episode's, every tick, and randomised away from the nominal robot.
+        let d = &domain[t * DOMAIN_WIDTH..(t + 1) * DOMAIN_WIDTH];
+        for (k, v) in d.iter().enumerate() {
+            assert_eq!(*v, info.domain[k] as f32, "tick {t} domain[{k}]");
+        }
+        for j in 0..12 {
+            let (a, x) = (action[12 * t + j], executed[12 * t + j]);
+            assert!(x.abs() <= clip);
+            if e == 0 {
+                if a.abs() < clip - 0.5 {
+                    assert!((x - a - 0.5).abs() < 1e-5, "tick {t}: {x} vs {a}");
+                    offset += 1;
+                }
+            } else {
+                assert_eq!(x, a);
+                same += 1;
+            }
+        }
+    }
+    assert!(offset > 100 && same > 100, "{offset} {same}");
+    let nominal = gaitd_expert::episode::ModelParams::default();
+    assert!(m
+        .episode_info
+        .iter()
+        .any(|e| e.domain[3] != nominal.joint_damping));
+    let cov = m.domain_coverage();
+    assert_eq!(cov.len(), DOMAIN_WIDTH);
+    assert!(cov.iter().all(|(_, lo, mean, hi)| lo <= mean && mean <= hi));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn action_noise_perturbs_what_is_executed_only() {
+    let dir = scratch("noise");
+    let size = CollectSize {
+        episodes: 1,
+        episode_s: 1.5,
+        episodes_per_shard: 1,
+        segment_s: 0.6,
+    };
+    let opts = CollectOptions {
+        domain: DomainRanges::nominal(),
+        action_noise_std: 0.2,
+        ..CollectOptions::default()
+    };
+    let m = collect_opts(&dir, &size, 3, &ExpertConfig::default(), &opts).unwrap();
+    assert_eq!(m.episode_info[0].domain[3], 1.0);
+    let bytes = std::fs::read(dir.join(&m.shards[0].file)).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let (a, x) = (f32s(&st, "action"), f32s(&st, "executed"));
+    let d: Vec<f64> = a
+        .iter()
+        .zip(&x)
+        .filter(|(a, _)| a.abs() < 9.0)
+        .map(|(a, x)| (x - a) as f64)
+        .collect();
+    assert!(d.len() > 1000, "{} ticks", m.ticks);
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    let std = (d.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
+    assert!(
+        mean.abs() < 0.02 && (std - 0.2).abs() < 0.02,
+        "mean {mean}, std {std}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -1,7 +1,9 @@
 //! The expert on the in-process simulator: it walks, tracks the command, can be driven through
 //! the learning action space, and is deterministic.
 
-use gaitd_expert::episode::{run_episode, run_many, Drive, EpisodeSpec, Push};
+use gaitd_expert::episode::{
+    run_episode, run_episode_driven, run_many, Drive, EpisodeSpec, ModelParams, Push, PushClock, Tick,
+};
 use gaitd_expert::{ExpertConfig, Gait};
 
 fn short(gait: Gait, speed: f64) -> EpisodeSpec {
@@ -52,6 +54,7 @@ fn the_same_spec_gives_the_same_episode() {
         at_s: 0.5,
         force: [0.0, 50.0, 0.0],
         duration_s: 0.1,
+        clock: PushClock::Window,
     });
     let a = run_episode(&spec, None).unwrap();
     let b = run_episode(&spec, None).unwrap();
@@ -65,6 +68,7 @@ fn a_hard_lateral_push_is_a_fall_and_is_reported_as_one() {
         at_s: 0.2,
         force: [0.0, 1500.0, 0.0],
         duration_s: 0.2,
+        clock: PushClock::Window,
     });
     let r = run_episode(&spec, None).unwrap();
     assert!(r.fell && r.fell_at_s.is_some(), "{r:?}");
@@ -81,4 +85,56 @@ fn bad_configurations_are_refused() {
     assert!(cfg.validate().unwrap_err().contains("height"));
     let cfg: ExpertConfig = toml::from_str("[mpc]\nhorizon = 0").unwrap();
     assert!(cfg.validate().unwrap_err().contains("horizon"));
+}
+
+#[test]
+fn an_episode_clocked_push_fires_without_a_window_and_ticks_show_it() {
+    let mut spec = EpisodeSpec::flat(Gait::trot(), 0.5, 0.0);
+    spec.pushes.push(Push {
+        at_s: 1.0,
+        force: [0.0, 1500.0, 0.0],
+        duration_s: 0.2,
+        clock: PushClock::Episode,
+    });
+    let mut pushed_ticks = 0;
+    let mut hook = |k: &Tick| pushed_ticks += usize::from(k.push[1] > 0.0);
+    let r = run_episode(&spec, Some(&mut hook)).unwrap();
+    assert!(r.fell && r.fell_at_s.unwrap() > 1.0, "{r:?}");
+    assert!(pushed_ticks > 0);
+}
+
+#[test]
+fn a_learner_needs_the_action_space_and_noise_is_seeded() {
+    let mut spec = short(Gait::trot(), 0.5);
+    spec.window_s = 0.5;
+    let mut zero = |_: &Tick| [0.0; 12];
+    let err = run_episode_driven(&spec, None, Some(&mut zero)).unwrap_err();
+    assert!(err.contains("ActionSpace"), "{err}");
+    spec.drive = Drive::ActionSpace;
+    spec.action_noise_std = 0.3;
+    let a = run_episode(&spec, None).unwrap();
+    assert_eq!(a, run_episode(&spec, None).unwrap());
+    spec.seed = 1;
+    assert_ne!(a, run_episode(&spec, None).unwrap());
+}
+
+#[test]
+fn the_expert_compensates_the_nominal_damping_on_a_randomised_robot() {
+    assert_eq!(
+        ExpertConfig::default().stance_damping_comp,
+        ModelParams::default().joint_damping
+    );
+    let mut spec = short(Gait::trot(), 1.0);
+    spec.drive = Drive::ActionSpace;
+    spec.model = ModelParams {
+        joint_damping: 2.0,
+        joint_frictionloss: 0.3,
+        joint_armature: 0.02,
+        mass_scale: 1.1,
+        motor_strength: 0.9,
+    };
+    let expert = spec.expert.clone();
+    let r = run_episode(&spec, None).unwrap();
+    assert_eq!(spec.expert, expert);
+    assert!(!r.fell && (r.mean_vx - 1.0).abs() < 0.2, "{r:?}");
 }

@@ -135,6 +135,16 @@ fn run(cli: Cli) -> Result<(), Failure> {
             params.substeps,
             params.control_dt,
         );
+        // The values in effect (the file's where the scenario leaves them out).
+        let (mj, d) = (model.mj(), model.joint_dof_addr()[0]);
+        println!(
+            "robot: joint damping {} N·m·s/rad, friction loss {} N·m, armature {} kg·m², mass scale {}, motor strength {}",
+            mj.dof_damping()[d],
+            mj.dof_frictionloss()[d],
+            mj.dof_armature()[d],
+            params.mass_scale,
+            params.motor_strength,
+        );
         println!(
             "scenario: {:.1} s, {} command points, {} pushes, seed {}",
             scenario.duration_s,

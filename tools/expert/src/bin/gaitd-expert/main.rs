@@ -7,7 +7,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use gaitd_expert::episode::{run_episode, EpisodeSpec, Tick};
+use gaitd_expert::collect::{CollectOptions, DomainRanges};
+use gaitd_expert::episode::{run_episode, Drive, EpisodeSpec, Tick};
 use gaitd_expert::eval::{self, EvalSize};
 use gaitd_expert::{report, ExpertConfig, Gait};
 
@@ -99,6 +100,18 @@ struct CollectArgs {
     /// Expert configuration (TOML); defaults when absent.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// No domain randomisation: nominal robot, default ground, no latency, no pushes.
+    #[arg(long, conflicts_with = "domain")]
+    nominal: bool,
+    /// Domain ranges (TOML, `DomainRanges`: every field optional, unknown fields an error).
+    #[arg(long)]
+    domain: Option<PathBuf>,
+    /// Gaussian noise on the executed action, action units (the expert keeps labelling).
+    #[arg(long, default_value_t = 0.0)]
+    action_noise: f64,
+    /// Send the expert's torques instead of driving through the action space (the old data).
+    #[arg(long)]
+    torque: bool,
 }
 
 fn load_config(path: &Option<PathBuf>) -> anyhow::Result<ExpertConfig> {
@@ -206,17 +219,41 @@ fn collect(a: &CollectArgs) -> anyhow::Result<()> {
     };
     let out = &a.out;
     let t0 = std::time::Instant::now();
-    let m = gaitd_expert::collect::collect(out, &size, a.seed, &expert).map_err(anyhow::Error::msg)?;
+    let opts = CollectOptions {
+        domain: match (&a.domain, a.nominal) {
+            (Some(p), _) => {
+                let text = std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+                toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
+            }
+            (None, true) => DomainRanges::nominal(),
+            (None, false) => DomainRanges::default(),
+        },
+        drive: if a.torque {
+            Drive::Torque
+        } else {
+            Drive::ActionSpace
+        },
+        action_noise_std: a.action_noise,
+        make_learner: None,
+    };
+    let m = gaitd_expert::collect::collect_opts(out, &size, a.seed, &expert, &opts)
+        .map_err(anyhow::Error::msg)?;
     println!(
-        "{} episodes ({} fell), {} ticks ({:.0} s simulated) in {:.1} s wall; {} shards and dataset.toml in {}",
+        "{} episodes ({} fell), {} ticks ({:.0} s simulated) in {:.1} s wall on {} threads; {} shards and dataset.toml in {}",
         m.episodes,
         m.falls,
         m.ticks,
         m.ticks as f64 * m.control_dt_s,
         t0.elapsed().as_secs_f64(),
+        rayon::current_num_threads(),
         m.shards.len(),
         out.display()
     );
+    let pushes: usize = m.episode_info.iter().map(|e| e.pushes).sum();
+    println!("domain (min / mean / max over episodes; {pushes} pushes):");
+    for (name, lo, mean, hi) in m.domain_coverage() {
+        println!("  {name:<20} {lo:>8.4} {mean:>8.4} {hi:>8.4}");
+    }
     Ok(())
 }
 

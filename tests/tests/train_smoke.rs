@@ -1,0 +1,71 @@
+//! The whole training pipeline in seconds (`gaitd-train run --preset smoke`: a few hundred
+//! ticks of expert data, one DAgger round, every network for one epoch), and the daemon
+//! walking its export in `policy` mode against the real simulator.
+
+use std::time::Duration;
+
+use gaitd_e2e::{scenario, unique_prefix, Proc, Scratch};
+
+#[test]
+fn a_smoke_training_run_exports_weights_the_daemon_runs() {
+    let dir = Scratch::new("trainsmoke");
+    let out = dir.path("run");
+    let out_s = out.display().to_string();
+    let train = Proc::spawn("gaitd-train", &["run", "--preset", "smoke", "--out", &out_s])
+        .wait(Duration::from_secs(600));
+    train.assert_success();
+    for f in [
+        "weights/manifest.toml",
+        "report/metrics.md",
+        "report/metrics.json",
+        "report/losses.png",
+        "data/expert/dataset.toml",
+        "data/dagger-1/dataset.toml",
+        "checkpoints/policy-0.safetensors",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing:\n{}", train.stderr);
+    }
+    let report = std::fs::read_to_string(out.join("report/metrics.md")).unwrap();
+    assert!(report.contains("| velocity |"), "{report}");
+    let d = gaitd_weights::load(&out.join("weights")).unwrap();
+    assert_eq!(d.value.outputs(), 4);
+    assert!(d.manifest.training.is_some());
+    // A second run into the same directory is refused: nothing is overwritten.
+    let again = Proc::spawn("gaitd-train", &["run", "--preset", "smoke", "--out", &out_s])
+        .wait(Duration::from_secs(60));
+    assert_eq!(again.status.and_then(|s| s.code()), Some(1), "{}", again.stderr);
+    assert!(again.stderr.contains("exists"), "{}", again.stderr);
+
+    // The daemon loads the export and drives the simulator with it.
+    let prefix = unique_prefix("trainsmoke");
+    let sim = Proc::spawn(
+        "gaitd-sim",
+        &[
+            "--lockstep",
+            "--prefix",
+            &prefix,
+            "--scenario",
+            &scenario("walk_push.toml"),
+        ],
+    );
+    let w = out.join("weights").display().to_string();
+    let daemon = Proc::spawn(
+        "gaitd",
+        &[
+            "--lockstep",
+            "--prefix",
+            &prefix,
+            "--mode",
+            "policy",
+            "--weights",
+            &w,
+            "--max-ticks",
+            "1700",
+        ],
+    )
+    .wait(Duration::from_secs(120));
+    sim.signal(libc::SIGTERM);
+    let _ = sim.wait(Duration::from_secs(20));
+    daemon.assert_success();
+    assert_eq!(daemon.summary_value("ticks"), 1700.0, "{}", daemon.stdout);
+}

@@ -1,0 +1,170 @@
+//! `gaitd-train`: the whole training pipeline in one command (see the crate README).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use gaitd_expert::ExpertConfig;
+use gaitd_train::closed_loop;
+use gaitd_train::pipeline::{self, Preset};
+
+#[derive(Parser)]
+#[command(
+    version,
+    about = "Trains the dreamer from the convex-MPC expert and writes a weights directory"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Collect, clone, DAgger, train dynamics/reward/value, export, report, into a new --out
+    /// (data/, checkpoints/, weights/, report/).
+    Run {
+        /// full (make train), quick (minutes) or smoke (seconds, for the tests).
+        #[arg(long, default_value = "full")]
+        preset: String,
+        /// A new directory; default target/train/run-<unix time>.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Expert configuration (TOML, as gaitd-expert --config).
+        #[arg(long)]
+        expert_config: Option<PathBuf>,
+    },
+    /// The cloned policy in closed loop through the real processes (`gaitd --mode policy`
+    /// beside `gaitd-sim --lockstep`): the named gaits at each speed and random gait vectors.
+    /// Writes closed_loop.md and closed_loop.json into --out.
+    ClosedLoop {
+        #[arg(long, default_value = "weights/trained")]
+        weights: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_delimiter = ',', default_value = "0.5,1.0,1.5,2.0")]
+        speeds: Vec<f64>,
+        /// Random gait vectors (the expert's distribution).
+        #[arg(long, default_value_t = 100)]
+        random: usize,
+        /// Measured window after the ramp, s.
+        #[arg(long, default_value_t = 20.0)]
+        window: f64,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Process pairs at a time.
+        #[arg(long, default_value_t = 2)]
+        parallel: usize,
+        /// The expert's results to compare with.
+        #[arg(long, default_value = "tools/expert/results/expert_eval.csv")]
+        expert_csv: PathBuf,
+    },
+}
+
+fn closed_loop(
+    weights: &Path,
+    out: &Path,
+    specs: &[closed_loop::CellSpec],
+    parallel: usize,
+    expert_csv: &Path,
+) -> anyhow::Result<()> {
+    gaitd_weights::load(weights).map_err(|e| anyhow::anyhow!("weights {}: {e}", weights.display()))?;
+    let expert = closed_loop::expert_grid(expert_csv)?;
+    std::fs::create_dir_all(out)?;
+    let work = out.join("work");
+    let t = std::time::Instant::now();
+    let cells = closed_loop::run(&closed_loop::bin_dir()?, weights, specs, &work, parallel)?;
+    let _ = std::fs::remove_dir_all(&work);
+    let mut md = closed_loop::markdown(&cells, &expert, weights, &gaitd_train::report::cpu());
+    md.push_str(&format!(
+        "\n{} cells in {:.1} min, {parallel} pairs at a time.\n",
+        cells.len(),
+        t.elapsed().as_secs_f64() / 60.0
+    ));
+    std::fs::write(
+        out.join("closed_loop.json"),
+        serde_json::to_string_pretty(&cells)?,
+    )?;
+    std::fs::write(out.join("closed_loop.md"), &md)?;
+    print!("{md}");
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::ClosedLoop {
+            weights,
+            out,
+            speeds,
+            random,
+            window,
+            seed,
+            parallel,
+            expert_csv,
+        } => {
+            if !(window.is_finite() && window > 0.0)
+                || speeds.iter().any(|v| !(v.is_finite() && (0.0..=3.0).contains(v)))
+            {
+                eprintln!("gaitd-train: --window must be > 0 s and --speeds in [0, 3] m/s");
+                return ExitCode::from(2);
+            }
+            let specs = closed_loop::cells(&speeds, random, window, seed);
+            match closed_loop(&weights, &out, &specs, parallel, &expert_csv) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("gaitd-train: {e:#}");
+                    ExitCode::from(1)
+                }
+            }
+        }
+        Cmd::Run {
+            preset,
+            out,
+            seed,
+            expert_config,
+        } => {
+            let mut p = match Preset::by_name(&preset) {
+                Ok(p) => p,
+                Err(e) => {
+                    eprintln!("gaitd-train: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            if let Some(s) = seed {
+                p.seed = s;
+            }
+            let expert = match expert_config {
+                None => ExpertConfig::default(),
+                Some(path) => match std::fs::read_to_string(&path)
+                    .map_err(|e| e.to_string())
+                    .and_then(|t| toml::from_str::<ExpertConfig>(&t).map_err(|e| e.to_string()))
+                    .and_then(|c| c.validate().map(|_| c))
+                {
+                    Ok(c) => c,
+                    Err(e) => {
+                        eprintln!("gaitd-train: expert config {}: {e}", path.display());
+                        return ExitCode::from(2);
+                    }
+                },
+            };
+            let out = out.unwrap_or_else(pipeline::default_out);
+            match pipeline::run(&out, &p, &expert) {
+                Ok(m) => {
+                    println!(
+                        "weights in {}, report in {} ({:.1} min)",
+                        out.join("weights").display(),
+                        out.join("report/metrics.md").display(),
+                        m.total_s / 60.0
+                    );
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("gaitd-train: {e:#}");
+                    ExitCode::from(1)
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,316 @@
+//! The networks as candle modules (hidden ELU layers, identity output, PyTorch weight
+//! layout), a training loop with early stopping on the held-out episodes, and the export into
+//! `gaitd_weights::Network`.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Linear, Module, Optimizer, VarBuilder, VarMap};
+use gaitd_weights::{Activation, Layer, Network};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand_core::{RngCore, SeedableRng};
+use serde::Serialize;
+
+pub struct Mlp {
+    layers: Vec<Linear>,
+    sizes: Vec<usize>,
+}
+
+impl Mlp {
+    /// `sizes`: input, hidden…, output.
+    pub fn new(vb: VarBuilder, sizes: &[usize]) -> Result<Mlp> {
+        let layers = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| candle_nn::linear(w[0], w[1], vb.pp(i.to_string())))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Mlp {
+            layers,
+            sizes: sizes.to_vec(),
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let mut h = x.clone();
+        let last = self.layers.len() - 1;
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h)?;
+            if i < last {
+                h = h.elu(1.0)?;
+            }
+        }
+        Ok(h)
+    }
+
+    /// The network as the weights format stores it. The output layer is folded with
+    /// `y ↦ y·scale + shift` (per output) so the stored net speaks raw units.
+    pub fn export(&self, name: &str, scale: &[f32], shift: &[f32]) -> Result<Network> {
+        let last = self.layers.len() - 1;
+        let mut layers = Vec::new();
+        for (i, l) in self.layers.iter().enumerate() {
+            let (inputs, outputs) = (self.sizes[i], self.sizes[i + 1]);
+            let mut weight: Vec<f32> = l.weight().flatten_all()?.to_vec1()?;
+            let mut bias: Vec<f32> = l.bias().context("bias")?.to_vec1()?;
+            if i == last {
+                for o in 0..outputs {
+                    for w in &mut weight[o * inputs..(o + 1) * inputs] {
+                        *w *= scale[o];
+                    }
+                    bias[o] = bias[o] * scale[o] + shift[o];
+                }
+            }
+            layers.push(Layer {
+                inputs,
+                outputs,
+                activation: if i == last {
+                    Activation::Identity
+                } else {
+                    Activation::Elu
+                },
+                weight,
+                bias,
+            });
+        }
+        Ok(Network {
+            name: name.into(),
+            layers,
+        })
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct FitOptions {
+    pub max_epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    /// Stop after this many epochs without a better held-out loss.
+    pub patience: usize,
+    /// The learning rate halves every `lr_halving` epochs.
+    pub lr_halving: usize,
+    pub seed: u64,
+    /// An epoch is this many samples drawn afresh from the shuffled training set (consecutive
+    /// ticks are nearly the same sample); 0 means all of them.
+    pub samples_per_epoch: usize,
+}
+
+/// What one fit did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Curve {
+    pub train: Vec<f64>,
+    pub val: Vec<f64>,
+    pub best_epoch: usize,
+    pub best_val: f64,
+    pub epoch_s: Vec<f64>,
+    pub samples: usize,
+    pub val_samples: usize,
+}
+
+fn snapshot(vars: &VarMap) -> Result<Vec<(String, Tensor)>> {
+    let data = vars
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+    let mut out: Vec<(String, Tensor)> = data
+        .iter()
+        .map(|(k, v)| Ok((k.clone(), v.as_tensor().copy()?)))
+        .collect::<candle_core::Result<_>>()?;
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(out)
+}
+
+fn restore(vars: &VarMap, snap: &[(String, Tensor)]) -> Result<()> {
+    let data = vars
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+    for (k, t) in snap {
+        let v: &Var = data.get(k).with_context(|| format!("variable {k}"))?;
+        v.set(t)?;
+    }
+    Ok(())
+}
+
+/// Minimises `loss(indices)` over `train` samples in shuffled batches, scores `val` after
+/// each epoch, keeps the best parameters (restored at the end) and checkpoints them to
+/// `checkpoint`. `loss` gets the sample indices of one batch.
+pub fn fit(
+    label: &str,
+    vars: &VarMap,
+    train: usize,
+    val: usize,
+    opts: &FitOptions,
+    checkpoint: Option<&Path>,
+    mut loss: impl FnMut(&[usize], bool) -> candle_core::Result<Tensor>,
+) -> Result<Curve> {
+    let mut opt = candle_nn::AdamW::new(
+        vars.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: opts.lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(opts.seed);
+    let mut order: Vec<usize> = (0..train).collect();
+    let mut curve = Curve {
+        best_val: f64::INFINITY,
+        samples: train,
+        val_samples: val,
+        ..Curve::default()
+    };
+    let mut best = snapshot(vars)?;
+    let per_epoch = if opts.samples_per_epoch == 0 {
+        train
+    } else {
+        opts.samples_per_epoch.min(train)
+    };
+    let batches = per_epoch.div_ceil(opts.batch.max(1));
+    let mut since_best = 0;
+    for epoch in 0..opts.max_epochs {
+        let start = Instant::now();
+        opt.set_learning_rate(opts.lr * 0.5f64.powf(epoch as f64 / opts.lr_halving.max(1) as f64));
+        for i in (1..order.len()).rev() {
+            let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+            order.swap(i, j);
+        }
+        let bar = ProgressBar::new(batches as u64).with_style(
+            ProgressStyle::with_template("{prefix:>14} {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        bar.set_prefix(format!("{label} {}", epoch + 1));
+        let (mut sum, mut n) = (0.0, 0usize);
+        for b in order[..per_epoch].chunks(opts.batch.max(1)) {
+            let l = loss(b, false)?;
+            opt.backward_step(&l)?;
+            sum += l.to_scalar::<f32>()? as f64 * b.len() as f64;
+            n += b.len();
+            bar.inc(1);
+            if n % (opts.batch * 50) < opts.batch {
+                bar.set_message(format!("loss {:.4}", sum / n as f64));
+            }
+        }
+        bar.finish_and_clear();
+        let train_loss = sum / n.max(1) as f64;
+        let val_idx: Vec<usize> = (0..val).collect();
+        let (mut vs, mut vn) = (0.0, 0usize);
+        for b in val_idx.chunks(opts.batch.max(1) * 4) {
+            vs += loss(b, true)?.to_scalar::<f32>()? as f64 * b.len() as f64;
+            vn += b.len();
+        }
+        let val_loss = if vn > 0 { vs / vn as f64 } else { train_loss };
+        curve.train.push(train_loss);
+        curve.val.push(val_loss);
+        curve.epoch_s.push(start.elapsed().as_secs_f64());
+        if val_loss < curve.best_val {
+            curve.best_val = val_loss;
+            curve.best_epoch = epoch + 1;
+            best = snapshot(vars)?;
+            if let Some(p) = checkpoint {
+                vars.save(p)
+                    .with_context(|| format!("checkpoint {}", p.display()))?;
+            }
+            since_best = 0;
+        } else {
+            since_best += 1;
+        }
+        eprintln!(
+            "{label}: epoch {} train {train_loss:.5} held-out {val_loss:.5} ({:.1} s)",
+            epoch + 1,
+            start.elapsed().as_secs_f64()
+        );
+        if since_best >= opts.patience {
+            break;
+        }
+    }
+    restore(vars, &best)?;
+    Ok(curve)
+}
+
+/// A fresh network with its variables.
+pub fn new_net(sizes: &[usize]) -> Result<(VarMap, Mlp)> {
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+    let net = Mlp::new(vb, sizes)?;
+    Ok((vars, net))
+}
+
+/// A `[rows, cols]` tensor from a flat buffer.
+pub fn tensor(data: Vec<f32>, rows: usize, cols: usize) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(data, (rows, cols), &Device::Cpu)
+}
+
+/// Predictions of `net` for `rows` inputs of `x` (flat, `cols` wide), in batches.
+pub fn predict(net: &Mlp, x: &[f32], cols: usize) -> Result<Vec<f32>> {
+    let rows = x.len() / cols;
+    let mut out = Vec::new();
+    for start in (0..rows).step_by(4096) {
+        let end = (start + 4096).min(rows);
+        let t = tensor(x[start * cols..end * cols].to_vec(), end - start, cols)?;
+        out.extend(net.forward(&t)?.flatten_all()?.to_vec1::<f32>()?);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn export_matches_candle_and_folds_the_output_scale() {
+        let (_vars, net) = new_net(&[5, 8, 3]).unwrap();
+        let x: Vec<f32> = (0..5).map(|i| i as f32 * 0.3 - 0.6).collect();
+        let y = predict(&net, &x, 5).unwrap();
+        let n = net.export("value", &[2.0, 1.0, 0.5], &[1.0, 0.0, -1.0]).unwrap();
+        let r = n.forward_reference(&x);
+        for i in 0..3 {
+            let want = [y[0] * 2.0 + 1.0, y[1], y[2] * 0.5 - 1.0][i];
+            assert!((r[i] - want).abs() < 1e-5, "{i}: {} vs {want}", r[i]);
+        }
+        assert_eq!(n.spec().sizes, vec![5, 8, 3]);
+    }
+
+    #[test]
+    fn fit_learns_a_line_and_keeps_the_best_epoch() {
+        let (vars, net) = new_net(&[1, 16, 1]).unwrap();
+        let xs: Vec<f32> = (0..256).map(|i| i as f32 / 128.0 - 1.0).collect();
+        let opts = FitOptions {
+            max_epochs: 60,
+            batch: 32,
+            lr: 1e-2,
+            patience: 60,
+            lr_halving: 30,
+            seed: 1,
+            samples_per_epoch: 0,
+        };
+        // Every 8th point is held out.
+        let (held, fitted): (Vec<f32>, Vec<f32>) = {
+            type Indexed = Vec<(usize, f32)>;
+            let (h, f): (Indexed, Indexed) = xs.iter().copied().enumerate().partition(|(i, _)| i % 8 == 0);
+            (
+                h.into_iter().map(|p| p.1).collect(),
+                f.into_iter().map(|p| p.1).collect(),
+            )
+        };
+        let curve = fit(
+            "line",
+            &vars,
+            fitted.len(),
+            held.len(),
+            &opts,
+            None,
+            |idx, val| {
+                let src = if val { &held } else { &fitted };
+                let x: Vec<f32> = idx.iter().map(|&i| src[i]).collect();
+                let y: Vec<f32> = x.iter().map(|v| 3.0 * v - 0.5).collect();
+                let n = x.len();
+                let p = net.forward(&tensor(x, n, 1)?)?;
+                (p - tensor(y, n, 1)?)?.sqr()?.mean_all()
+            },
+        )
+        .unwrap();
+        assert!(curve.best_val < 1e-2, "{curve:?}");
+        assert!(curve.val[0] > curve.best_val);
+    }
+}

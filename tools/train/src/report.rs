@@ -1,0 +1,171 @@
+//! The training report: `metrics.json` (everything), `metrics.md` (the acceptance numbers)
+//! and `losses.png` (train and held-out loss per epoch of every network).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use plotters::prelude::*;
+
+use crate::mlp::Curve;
+use crate::pipeline::Metrics;
+
+pub fn cpu() -> String {
+    gaitd_stallprobe::cpu_description()
+}
+
+pub fn write(dir: &Path, m: &Metrics) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+    let json = serde_json::to_string_pretty(m)?;
+    atomic(&dir.join("metrics.json"), json.as_bytes())?;
+    atomic(&dir.join("metrics.md"), markdown(m).as_bytes())?;
+    let png = dir.join("losses.png");
+    losses(&png, m).map_err(|e| anyhow::anyhow!("{}: {e}", png.display()))?;
+    Ok(())
+}
+
+fn atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, bytes).with_context(|| format!("{}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("{}", path.display()))
+}
+
+pub fn markdown(m: &Metrics) -> String {
+    let mut s = String::new();
+    let p = &m.preset;
+    let _ = writeln!(s, "# Dreamer training report (preset {})\n", p.name);
+    let _ = writeln!(
+        s,
+        "Machine: {}. Seed {}. Hidden sizes {:?}, ELU. Total {:.1} min.\n",
+        m.cpu,
+        p.seed,
+        p.hidden,
+        m.total_s / 60.0
+    );
+    s.push_str("## Data\n\n| source | episodes | ticks | falls |\n|---|---|---|---|\n");
+    for d in &m.data {
+        let _ = writeln!(s, "| {} | {} | {} | {} |", d.source, d.episodes, d.ticks, d.falls);
+    }
+    let _ = writeln!(
+        s,
+        "\nHeld out: {:.0} % of the episodes of each source (by episode). Reward scales (velocity, energy, angular velocity, continuity): {:?}; a fall is charged {:?} per tick (scaled) forever after.\n",
+        p.holdout * 100.0,
+        m.reward_scales,
+        m.fall_reward
+    );
+    s.push_str("## Policy and DAgger\n\n| round | held-out action error / variance | clone up / expert up | clone vx error (m/s) | expert vx error (m/s) | epochs | s per epoch |\n|---|---|---|---|---|---|---|\n");
+    for r in &m.rounds {
+        let (up, ve, ee) = match &r.success {
+            // No cell where both stayed up: no speed error to compare.
+            Some(x) if x.clone_up == 0 => (format!("0/{}", x.expert_up), "—".into(), "—".into()),
+            Some(x) => (
+                format!("{}/{}", x.clone_up, x.expert_up),
+                format!("{:.3}", x.clone_vx_err),
+                format!("{:.3}", x.expert_vx_err),
+            ),
+            None => ("—".into(), "—".into(), "—".into()),
+        };
+        let c = &r.policy.curve;
+        let _ = writeln!(
+            s,
+            "| {} | {:.4} | {up} | {ve} | {ee} | {} (best {}) | {:.1} |",
+            r.round,
+            r.policy.relative_action_error,
+            c.train.len(),
+            c.best_epoch,
+            mean(&c.epoch_s)
+        );
+    }
+    let d = &m.dynamics;
+    let _ = writeln!(
+        s,
+        "\n## Dynamics (held out; RMS error in units of each slot's std)\n\n| slots | 1 step | zero change | {h} steps open loop | zero change | ratio |\n|---|---|---|---|---|---|",
+        h = d.horizon
+    );
+    for g in &d.groups {
+        let _ = writeln!(
+            s,
+            "| {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} |",
+            g.group,
+            g.one_step,
+            g.one_step_zero_change,
+            g.multi_step,
+            g.multi_step_zero_change,
+            g.multi_step / g.multi_step_zero_change.max(1e-12)
+        );
+    }
+    s.push_str(
+        "\n## Reward and value (held-out R² per term)\n\n| term | reward R² | value R² |\n|---|---|---|\n",
+    );
+    for (i, t) in gaitd_weights::REWARD_TERMS.iter().enumerate() {
+        let _ = writeln!(s, "| {t} | {:.3} | {:.3} |", m.reward.r2[i], m.value.r2[i]);
+    }
+    s.push_str("\n## Stages\n\n| stage | s |\n|---|---|\n");
+    for st in &m.stages {
+        let _ = writeln!(s, "| {} | {:.1} |", st.name, st.seconds);
+    }
+    s.push_str("\n![losses](losses.png)\n");
+    s
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+fn losses(path: &Path, m: &Metrics) -> Result<(), Box<dyn std::error::Error>> {
+    gaitd_expert::report::register_font()?;
+    let mut policy = Curve::default();
+    for r in &m.rounds {
+        policy.train.extend(&r.policy.curve.train);
+        policy.val.extend(&r.policy.curve.val);
+    }
+    let panels: [(&str, &Curve); 4] = [
+        ("policy (all rounds)", &policy),
+        ("dynamics", &m.dynamics.curve),
+        ("reward", &m.reward.curve),
+        ("value", &m.value.curve),
+    ];
+    let root = BitMapBackend::new(path, (1600, 420)).into_drawing_area();
+    root.fill(&WHITE)?;
+    for (area, (name, c)) in root.split_evenly((1, 4)).iter().zip(panels) {
+        let all: Vec<f64> = c
+            .train
+            .iter()
+            .chain(&c.val)
+            .copied()
+            .filter(|v| v.is_finite() && *v > 0.0)
+            .collect();
+        let (lo, hi) = all
+            .iter()
+            .fold((f64::INFINITY, 0.0f64), |(a, b), &v| (a.min(v), b.max(v)));
+        let (lo, hi) = if all.is_empty() {
+            (1e-3, 1.0)
+        } else {
+            (lo * 0.8, hi * 1.25)
+        };
+        let n = c.train.len().max(2);
+        let mut chart = ChartBuilder::on(area)
+            .caption(format!("{name}: loss per epoch"), ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(1f64..n as f64, (lo..hi).log_scale())?;
+        chart.configure_mesh().x_desc("epoch").draw()?;
+        for (series, color, label) in [(&c.train, BLUE, "train"), (&c.val, RED, "held out")] {
+            chart
+                .draw_series(LineSeries::new(
+                    series.iter().enumerate().map(|(i, v)| (i as f64 + 1.0, *v)),
+                    color.stroke_width(2),
+                ))?
+                .label(label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}

@@ -1,0 +1,473 @@
+//! The four networks' training: the data each sees, its loss and its held-out metrics.
+//!
+//! - policy: the 30-frame history → the expert's action (behaviour cloning; DAgger adds data);
+//! - dynamics: (n(o), a) → Δo of the physical slots, trained one step ahead and on open-loop
+//!   rollouts of the planner's horizon with the grounded slots taken from the data, as the
+//!   planner grounds them;
+//! - reward: (n(o), a) → the four scaled terms;
+//! - value: n(o) → the four scaled discounted returns.
+
+use std::ops::Range;
+use std::path::Path;
+
+use anyhow::Result;
+use candle_core::Tensor;
+use gaitd_weights::obs::{slot, ACTION_DIM, HISTORY, OBS_DIM};
+use gaitd_weights::Network;
+use serde::Serialize;
+
+use crate::dataset::Episode;
+use crate::frames::history_into;
+use crate::mlp::{fit, new_net, predict, tensor, Curve, FitOptions};
+use crate::targets::{Returns, TERMS};
+
+const IN: usize = OBS_DIM + ACTION_DIM;
+
+/// The slots the dynamics model predicts; the planner grounds the rest.
+pub const PHYSICAL: [(&str, Range<usize>); 4] = [
+    ("projected_gravity", slot::PROJECTED_GRAVITY),
+    ("base_ang_vel", slot::BASE_ANG_VEL),
+    ("joint_pos", slot::JOINT_POS),
+    ("joint_vel", slot::JOINT_VEL),
+];
+
+pub fn physical_mask() -> [f32; OBS_DIM] {
+    let mut m = [0.0; OBS_DIM];
+    for (_, r) in PHYSICAL {
+        m[r].fill(1.0);
+    }
+    m
+}
+
+/// Everything the trainers share: episodes, their normalised frames, the split.
+pub struct Corpus {
+    pub episodes: Vec<Episode>,
+    pub norm: Vec<Vec<[f32; OBS_DIM]>>,
+    pub train: Vec<usize>,
+    pub val: Vec<usize>,
+    pub mean: [f32; OBS_DIM],
+    pub std: [f32; OBS_DIM],
+}
+
+impl Corpus {
+    pub fn new(episodes: Vec<Episode>, train: Vec<usize>, val: Vec<usize>) -> Corpus {
+        let tr: Vec<&Episode> = train.iter().map(|&i| &episodes[i]).collect();
+        let (mean, std) = crate::targets::obs_moments(&tr);
+        let norm = episodes
+            .iter()
+            .map(|e| {
+                e.frames
+                    .iter()
+                    .map(|f| std::array::from_fn(|j| (f[j] - mean[j]) / std[j]))
+                    .collect()
+            })
+            .collect();
+        Corpus {
+            episodes,
+            norm,
+            train,
+            val,
+            mean,
+            std,
+        }
+    }
+
+    /// Adds episodes (a DAgger round), normalised with the existing statistics so the
+    /// policy's inputs keep their meaning; a share `holdout` of them is held out.
+    pub fn extend(mut self, new: Vec<Episode>, holdout: f64, seed: u64) -> Corpus {
+        let base = self.episodes.len();
+        let (tr, va) = crate::targets::split(new.len(), holdout, seed);
+        self.train.extend(tr.into_iter().map(|i| base + i));
+        self.val.extend(va.into_iter().map(|i| base + i));
+        for e in new {
+            let (mean, std) = (self.mean, self.std);
+            self.norm.push(
+                e.frames
+                    .iter()
+                    .map(|f| std::array::from_fn(|j| (f[j] - mean[j]) / std[j]))
+                    .collect(),
+            );
+            self.episodes.push(e);
+        }
+        self
+    }
+
+    /// (episode, tick) samples of the given episodes: ticks `0..len − tail(e)`.
+    fn samples(&self, eps: &[usize], tail: impl Fn(&Episode) -> usize) -> Vec<(usize, usize)> {
+        let mut out = Vec::new();
+        for &e in eps {
+            let ep = &self.episodes[e];
+            let n = ep.len().saturating_sub(tail(ep));
+            out.extend((0..n).map(|t| (e, t)));
+        }
+        out
+    }
+}
+
+fn hidden_sizes(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
+    let mut s = vec![input];
+    s.extend_from_slice(hidden);
+    s.push(output);
+    s
+}
+
+/// R² of `pred` against `truth`, per column.
+pub fn r2(pred: &[f32], truth: &[f32], cols: usize) -> Vec<f64> {
+    let rows = truth.len() / cols;
+    (0..cols)
+        .map(|c| {
+            let mean = (0..rows).map(|r| truth[r * cols + c] as f64).sum::<f64>() / rows.max(1) as f64;
+            let (mut ss_res, mut ss_tot) = (0.0, 0.0);
+            for r in 0..rows {
+                let (p, t) = (pred[r * cols + c] as f64, truth[r * cols + c] as f64);
+                ss_res += (p - t).powi(2);
+                ss_tot += (t - mean).powi(2);
+            }
+            if ss_tot > 0.0 {
+                1.0 - ss_res / ss_tot
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PolicyMetrics {
+    /// Held-out Σ_j MSE_j / Σ_j Var_j of the expert's actions.
+    pub relative_action_error: f64,
+    pub curve: Curve,
+}
+
+/// (episode, tick) pairs.
+type Samples<'a> = &'a [(usize, usize)];
+
+/// Ticks dropped before a fall: the expert's labels there are of a robot already lost.
+pub const PRE_FALL_DROP: usize = 66;
+
+/// The policy's trainable state, kept across DAgger rounds (each round trains on from it).
+pub struct PolicyNet {
+    vars: candle_nn::VarMap,
+    net: crate::mlp::Mlp,
+}
+
+impl PolicyNet {
+    pub fn new(hidden: &[usize]) -> Result<PolicyNet> {
+        let (vars, net) = new_net(&hidden_sizes(HISTORY * OBS_DIM, hidden, ACTION_DIM))?;
+        Ok(PolicyNet { vars, net })
+    }
+}
+
+/// Trains (or trains on) the policy on every episode of the corpus.
+pub fn train_policy(
+    c: &Corpus,
+    p: &PolicyNet,
+    opts: &FitOptions,
+    ckpt: Option<&Path>,
+) -> Result<(Network, PolicyMetrics)> {
+    let tail = |e: &Episode| if e.fell { PRE_FALL_DROP } else { 0 };
+    let tr = c.samples(&c.train, tail);
+    let va = c.samples(&c.val, tail);
+    let (vars, net) = (&p.vars, &p.net);
+    let w = HISTORY * OBS_DIM;
+    let batch = |s: &[(usize, usize)], idx: &[usize]| -> candle_core::Result<(Tensor, Tensor)> {
+        let mut x = vec![0.0; idx.len() * w];
+        let mut y = Vec::with_capacity(idx.len() * ACTION_DIM);
+        for (r, &i) in idx.iter().enumerate() {
+            let (e, t) = s[i];
+            history_into(&c.norm[e], t, &mut x[r * w..(r + 1) * w]);
+            y.extend_from_slice(&c.episodes[e].label[t]);
+        }
+        Ok((tensor(x, idx.len(), w)?, tensor(y, idx.len(), ACTION_DIM)?))
+    };
+    let curve = fit("policy", vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
+        let (x, y) = batch(if val { &va } else { &tr }, idx)?;
+        (net.forward(&x)? - y)?.sqr()?.mean_all()
+    })?;
+    // Held-out relative error.
+    let (mut se, mut n) = ([0f64; ACTION_DIM], 0usize);
+    let (mut s1, mut s2) = ([0f64; ACTION_DIM], [0f64; ACTION_DIM]);
+    let all: Vec<usize> = (0..va.len()).collect();
+    for chunk in all.chunks(2048) {
+        let (x, y) = batch(&va, chunk)?;
+        let p: Vec<f32> = net.forward(&x)?.flatten_all()?.to_vec1()?;
+        let y: Vec<f32> = y.flatten_all()?.to_vec1()?;
+        for r in 0..chunk.len() {
+            for j in 0..ACTION_DIM {
+                let (pv, yv) = (p[r * ACTION_DIM + j] as f64, y[r * ACTION_DIM + j] as f64);
+                se[j] += (pv - yv).powi(2);
+                s1[j] += yv;
+                s2[j] += yv * yv;
+            }
+        }
+        n += chunk.len();
+    }
+    let nf = n.max(1) as f64;
+    let var: f64 = (0..ACTION_DIM).map(|j| s2[j] / nf - (s1[j] / nf).powi(2)).sum();
+    let rel = se.iter().sum::<f64>() / nf / var.max(1e-12);
+    let netw = net.export("policy", &[1.0; ACTION_DIM], &[0.0; ACTION_DIM])?;
+    Ok((
+        netw,
+        PolicyMetrics {
+            relative_action_error: rel,
+            curve,
+        },
+    ))
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DynamicsMetrics {
+    pub horizon: usize,
+    /// Per physical slot group: held-out RMS error in units of each slot's std, one step and
+    /// `horizon` steps open loop, and the same for the zero-change predictor.
+    pub groups: Vec<GroupError>,
+    pub curve: Curve,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct GroupError {
+    pub group: String,
+    pub one_step: f64,
+    pub one_step_zero_change: f64,
+    pub multi_step: f64,
+    pub multi_step_zero_change: f64,
+}
+
+pub fn train_dynamics(
+    c: &Corpus,
+    hidden: &[usize],
+    horizon: usize,
+    opts: &FitOptions,
+    ckpt: Option<&Path>,
+) -> Result<(Network, DynamicsMetrics)> {
+    let h = horizon.max(1);
+    let tr = c.samples(&c.train, |_| h);
+    let va = c.samples(&c.val, |_| h);
+    let mask = physical_mask();
+    // Δ statistics of the physical slots (training episodes).
+    let deltas = c.train.iter().flat_map(|&e| {
+        let f = &c.episodes[e].frames;
+        (0..f.len().saturating_sub(1))
+            .map(move |t| std::array::from_fn::<f32, OBS_DIM, _>(|j| f[t + 1][j] - f[t][j]))
+    });
+    let (dmean, dstd) = crate::targets::moments(deltas, 1e-6);
+    let dmean: [f32; OBS_DIM] = std::array::from_fn(|j| dmean[j] * mask[j]);
+    let dstd: [f32; OBS_DIM] = std::array::from_fn(|j| if mask[j] > 0.0 { dstd[j] } else { 0.0 });
+    let (vars, net) = new_net(&hidden_sizes(IN, hidden, OBS_DIM))?;
+    let row = |v: &[f32]| tensor(v.to_vec(), 1, OBS_DIM);
+    let (t_mean, t_std, t_mask) = (row(&c.mean)?, row(&c.std)?, row(&mask)?);
+    let (t_dmean, t_dstd) = (row(&dmean)?, row(&dstd)?);
+    let inv_mask = (1.0 - &t_mask)?;
+    let n_phys = mask.iter().sum::<f32>() as f64;
+    // Frames o_{t..=t+h} and actions a_{t..t+h} of a batch, raw units.
+    let gather = |s: &[(usize, usize)], idx: &[usize]| -> candle_core::Result<(Vec<Tensor>, Vec<Tensor>)> {
+        let mut os = Vec::new();
+        let mut acts = Vec::new();
+        for k in 0..=h {
+            let mut o = Vec::with_capacity(idx.len() * OBS_DIM);
+            let mut a = Vec::with_capacity(idx.len() * ACTION_DIM);
+            for &i in idx {
+                let (e, t) = s[i];
+                o.extend_from_slice(&c.episodes[e].frames[t + k]);
+                a.extend_from_slice(&c.episodes[e].executed[t + k]);
+            }
+            os.push(tensor(o, idx.len(), OBS_DIM)?);
+            acts.push(tensor(a, idx.len(), ACTION_DIM)?);
+        }
+        Ok((os, acts))
+    };
+    // One rollout step: the model's next frame with the known slots from the data.
+    let step = |o: &Tensor, a: &Tensor, truth_next: &Tensor| -> candle_core::Result<(Tensor, Tensor)> {
+        let x = Tensor::cat(&[o.broadcast_sub(&t_mean)?.broadcast_div(&t_std)?, a.clone()], 1)?;
+        let d = net.forward(&x)?;
+        let delta = d.broadcast_mul(&t_dstd)?.broadcast_add(&t_dmean)?;
+        let next = ((o + delta)?.broadcast_mul(&t_mask)? + truth_next.broadcast_mul(&inv_mask)?)?;
+        Ok((d, next))
+    };
+    let curve = fit("dynamics", &vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
+        let (os, acts) = gather(if val { &va } else { &tr }, idx)?;
+        let b = idx.len() as f64;
+        let mut o = os[0].clone();
+        let mut loss = Tensor::zeros((), candle_core::DType::F32, &candle_core::Device::Cpu)?;
+        for k in 0..h {
+            let (d, next) = step(&o, &acts[k], &os[k + 1])?;
+            if k == 0 {
+                // One step, in units of each slot's Δ std.
+                let safe = t_dstd.broadcast_add(&inv_mask)?;
+                let target = (&os[1] - &os[0])?.broadcast_sub(&t_dmean)?.broadcast_div(&safe)?;
+                let e = (d - target)?.broadcast_mul(&t_mask)?.sqr()?.sum_all()?;
+                loss = (loss + (e / (b * n_phys))?)?;
+            }
+            let e = (&next - &os[k + 1])?
+                .broadcast_div(&t_std)?
+                .broadcast_mul(&t_mask)?
+                .sqr()?
+                .sum_all()?;
+            loss = (loss + (e / (b * n_phys * h as f64))?)?;
+            o = next;
+        }
+        Ok(loss)
+    })?;
+    // Held-out errors per group, model against zero change.
+    let mut sums = vec![[0f64; 4]; PHYSICAL.len()];
+    let mut count = 0usize;
+    let all: Vec<usize> = (0..va.len()).collect();
+    for chunk in all.chunks(4096) {
+        let (os, acts) = gather(&va, chunk)?;
+        let mut o = os[0].clone();
+        let first: Vec<f32> = os[0].flatten_all()?.to_vec1()?;
+        for k in 0..h {
+            let (_, next) = step(&o, &acts[k], &os[k + 1])?;
+            if k == 0 || k == h - 1 {
+                let p: Vec<f32> = next.flatten_all()?.to_vec1()?;
+                let t: Vec<f32> = os[k + 1].flatten_all()?.to_vec1()?;
+                let col = if k == 0 { 0 } else { 2 };
+                for r in 0..chunk.len() {
+                    for (g, (_, range)) in PHYSICAL.iter().enumerate() {
+                        for j in range.clone() {
+                            let i = r * OBS_DIM + j;
+                            sums[g][col] += (((p[i] - t[i]) / c.std[j]) as f64).powi(2);
+                            sums[g][col + 1] += (((first[i] - t[i]) / c.std[j]) as f64).powi(2);
+                        }
+                    }
+                }
+                if h == 1 {
+                    for g in sums.iter_mut() {
+                        g[2] = g[0];
+                        g[3] = g[1];
+                    }
+                }
+            }
+            o = next;
+        }
+        count += chunk.len();
+    }
+    let groups = PHYSICAL
+        .iter()
+        .zip(&sums)
+        .map(|((name, r), s)| {
+            let n = (count * r.len()).max(1) as f64;
+            GroupError {
+                group: name.to_string(),
+                one_step: (s[0] / n).sqrt(),
+                one_step_zero_change: (s[1] / n).sqrt(),
+                multi_step: (s[2] / n).sqrt(),
+                multi_step_zero_change: (s[3] / n).sqrt(),
+            }
+        })
+        .collect();
+    let netw = net.export("dynamics", &dstd, &dmean)?;
+    Ok((
+        netw,
+        DynamicsMetrics {
+            horizon: h,
+            groups,
+            curve,
+        },
+    ))
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TermMetrics {
+    /// Held-out R² per term (velocity, energy, angular velocity, action continuity).
+    pub r2: Vec<f64>,
+    pub curve: Curve,
+}
+
+/// A regression from `input(e, t)` (flat `cols`) to `target(e, t)` (TERMS), targets
+/// standardised for training and folded back at export.
+#[allow(clippy::too_many_arguments)]
+fn regress(
+    label: &str,
+    c: &Corpus,
+    samples: (Samples, Samples),
+    cols: usize,
+    input: &dyn Fn(usize, usize, &mut Vec<f32>),
+    target: &dyn Fn(usize, usize) -> [f32; TERMS],
+    hidden: &[usize],
+    opts: &FitOptions,
+    ckpt: Option<&Path>,
+) -> Result<(Network, TermMetrics)> {
+    let (tr, va) = samples;
+    let (tmean, tstd) = crate::targets::moments(tr.iter().map(|&(e, t)| target(e, t)), 1e-9);
+    let (vars, net) = new_net(&hidden_sizes(cols, hidden, TERMS))?;
+    let batch = |s: &[(usize, usize)], idx: &[usize]| -> candle_core::Result<(Tensor, Tensor)> {
+        let mut x = Vec::with_capacity(idx.len() * cols);
+        let mut y = Vec::with_capacity(idx.len() * TERMS);
+        for &i in idx {
+            let (e, t) = s[i];
+            input(e, t, &mut x);
+            let v = target(e, t);
+            y.extend((0..TERMS).map(|k| (v[k] - tmean[k]) / tstd[k]));
+        }
+        Ok((tensor(x, idx.len(), cols)?, tensor(y, idx.len(), TERMS)?))
+    };
+    let curve = fit(label, &vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
+        let (x, y) = batch(if val { va } else { tr }, idx)?;
+        (net.forward(&x)? - y)?.sqr()?.mean_all()
+    })?;
+    let mut xs = Vec::new();
+    let mut ys = Vec::new();
+    for &(e, t) in va {
+        input(e, t, &mut xs);
+        ys.extend(target(e, t));
+    }
+    let p: Vec<f32> = predict(&net, &xs, cols)?
+        .chunks(TERMS)
+        .flat_map(|r| (0..TERMS).map(|k| r[k] * tstd[k] + tmean[k]).collect::<Vec<_>>())
+        .collect();
+    let _ = c;
+    let netw = net.export(label, &tstd, &tmean)?;
+    Ok((
+        netw,
+        TermMetrics {
+            r2: r2(&p, &ys, TERMS),
+            curve,
+        },
+    ))
+}
+
+pub fn train_reward(
+    c: &Corpus,
+    ret: &Returns,
+    hidden: &[usize],
+    opts: &FitOptions,
+    ckpt: Option<&Path>,
+) -> Result<(Network, TermMetrics)> {
+    let tr = c.samples(&c.train, |_| 1);
+    let va = c.samples(&c.val, |_| 1);
+    let input = |e: usize, t: usize, x: &mut Vec<f32>| {
+        x.extend_from_slice(&c.norm[e][t]);
+        x.extend_from_slice(&c.episodes[e].executed[t]);
+    };
+    let target = |e: usize, t: usize| ret.rewards[e][t];
+    regress("reward", c, (&tr, &va), IN, &input, &target, hidden, opts, ckpt)
+}
+
+pub fn train_value(
+    c: &Corpus,
+    ret: &Returns,
+    hidden: &[usize],
+    opts: &FitOptions,
+    ckpt: Option<&Path>,
+) -> Result<(Network, TermMetrics)> {
+    let pick = |eps: &[usize]| -> Vec<(usize, usize)> {
+        eps.iter()
+            .flat_map(|&e| (0..ret.usable[e]).map(move |t| (e, t)))
+            .collect()
+    };
+    let (tr, va) = (pick(&c.train), pick(&c.val));
+    let input = |e: usize, t: usize, x: &mut Vec<f32>| x.extend_from_slice(&c.norm[e][t]);
+    let target = |e: usize, t: usize| ret.returns[e][t];
+    regress(
+        "value",
+        c,
+        (&tr, &va),
+        OBS_DIM,
+        &input,
+        &target,
+        hidden,
+        opts,
+        ckpt,
+    )
+}

@@ -1,0 +1,86 @@
+//! A frame built by the training tool from a recorded tick equals the frame the daemon builds
+//! from the same LowState through its own path (`gaitd::learned::Learned::observe`).
+
+use gaitd::config::{Config, Mode};
+use gaitd::learned::Learned;
+use gaitd_expert::collect::CollectSize;
+use gaitd_expert::ExpertConfig;
+use gaitd_schema::{LowCmd, LowState, Message, OperatorCmd};
+use gaitd_weights::obs::{slot, OBS_DIM};
+
+#[test]
+fn a_recorded_tick_gives_the_daemons_frame() {
+    let dir = std::env::temp_dir().join(format!("gaitd-train-frames-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let size = CollectSize {
+        episodes: 1,
+        episode_s: 1.5,
+        episodes_per_shard: 1,
+        segment_s: 0.5,
+    };
+    let noise = 0.3;
+    gaitd_expert::collect::collect_with(&dir, &size, 5, &ExpertConfig::default(), &|_| None, noise).unwrap();
+    let space = gaitd_expert::action_space::ActionSpace::default();
+    let qn = space.q_nominal.map(|v| v as f32);
+    let eps = gaitd_train::dataset::load_raw(&dir, &qn, space.clip as f32).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    let e = &eps[0];
+    assert!(e.len() > 300, "{} ticks", e.len());
+
+    let dreamer = gaitd_weights::random(1, &[16]).unwrap();
+    let mut checked = 0;
+    for t in [2, 150, 300, e.len() - 1] {
+        let raw = &e.raw[t];
+        let cfg = Config {
+            mode: Mode::Policy,
+            ..Config::default()
+        };
+        let mut cfg = cfg;
+        cfg.gait.duty = raw.gait[4];
+        let mut l = Learned::new(&cfg, &dreamer).unwrap();
+        // The daemon's memory of the two commands it sent before this tick.
+        let mut cmd = LowCmd::empty(1);
+        l.command(&e.executed[t - 2], &mut cmd);
+        l.sent(&cmd);
+        l.command(&e.executed[t - 1], &mut cmd);
+        l.sent(&cmd);
+        let dt = 1.0 / cfg.rate_hz as f32;
+        l.set_clock(raw.clock - raw.gait[3] * dt);
+        let mut state = LowState::empty(1);
+        state.q = raw.q;
+        state.dq = raw.dq;
+        state.imu_quat = raw.imu_quat;
+        state.imu_gyro = raw.gyro;
+        let mut op = OperatorCmd::empty(1);
+        op.vx = raw.command[0];
+        op.vy = raw.command[1];
+        op.yaw_rate = raw.command[2];
+        op.fixed_gait = 1;
+        op.gait = [raw.gait[0], raw.gait[1], raw.gait[2]];
+        op.gait_freq_hz = raw.gait[3];
+        l.observe(&state, &op);
+        let daemon = l.frame();
+        let recorded = &e.frames[t];
+        for j in 0..OBS_DIM {
+            // The action slots go through q_des and back in the daemon (it records what it
+            // sent): equal up to that round trip. The clock through one f·dt step.
+            let tol = if slot::ACTION.contains(&j) || slot::LAST_ACTION.contains(&j) {
+                1e-5
+            } else if slot::CLOCK_SIN.contains(&j) || slot::CLOCK_COS.contains(&j) {
+                1e-4
+            } else {
+                0.0
+            };
+            assert!(
+                (daemon[j] - recorded[j]).abs() <= tol,
+                "tick {t} slot {j}: daemon {} recorded {}",
+                daemon[j],
+                recorded[j]
+            );
+        }
+        checked += 1;
+    }
+    assert_eq!(checked, 4);
+    // The recorded actions are what was executed, not only the expert's labels (noise on).
+    assert!(e.executed.iter().zip(&e.label).any(|(a, b)| a != b));
+}
