@@ -88,6 +88,41 @@ pub fn scenario(name: &str) -> String {
         .to_string()
 }
 
+/// The daemon in `policy` mode with `weights` (None: no `--weights` and no `$GAITD_WEIGHTS`,
+/// so its default) beside the lockstep simulator on `walk_push.toml`, for `ticks` ticks;
+/// returns the daemon's output once the simulator is stopped too.
+pub fn policy_walk(test: &str, weights: Option<&str>, ticks: u64) -> Output {
+    let prefix = unique_prefix(test);
+    let sim = Proc::spawn(
+        "gaitd-sim",
+        &[
+            "--lockstep",
+            "--prefix",
+            &prefix,
+            "--scenario",
+            &scenario("walk_push.toml"),
+        ],
+    );
+    let ticks = ticks.to_string();
+    let mut args = vec![
+        "--lockstep",
+        "--prefix",
+        &prefix,
+        "--mode",
+        "policy",
+        "--max-ticks",
+        &ticks,
+    ];
+    if let Some(w) = weights {
+        args.extend(["--weights", w]);
+    }
+    let daemon =
+        Proc::spawn_env_without("gaitd", &args, &[], &["GAITD_WEIGHTS"]).wait(Duration::from_secs(120));
+    sim.signal(libc::SIGTERM);
+    let _ = sim.wait(Duration::from_secs(20));
+    daemon
+}
+
 /// A child process that is killed and reaped when dropped, so a failing test leaves nothing
 /// running (an unreaped child keeps its iceoryx2 node looking alive).
 pub struct Proc {

@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use gaitd_e2e::{scenario, unique_prefix, Proc, Scratch};
+use gaitd_e2e::{policy_walk, Proc, Scratch};
 
 #[test]
 fn a_smoke_training_run_exports_weights_the_daemon_runs() {
@@ -37,35 +37,8 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     assert!(again.stderr.contains("exists"), "{}", again.stderr);
 
     // The daemon loads the export and drives the simulator with it.
-    let prefix = unique_prefix("trainsmoke");
-    let sim = Proc::spawn(
-        "gaitd-sim",
-        &[
-            "--lockstep",
-            "--prefix",
-            &prefix,
-            "--scenario",
-            &scenario("walk_push.toml"),
-        ],
-    );
     let w = out.join("weights").display().to_string();
-    let daemon = Proc::spawn(
-        "gaitd",
-        &[
-            "--lockstep",
-            "--prefix",
-            &prefix,
-            "--mode",
-            "policy",
-            "--weights",
-            &w,
-            "--max-ticks",
-            "1700",
-        ],
-    )
-    .wait(Duration::from_secs(120));
-    sim.signal(libc::SIGTERM);
-    let _ = sim.wait(Duration::from_secs(20));
+    let daemon = policy_walk("trainsmoke", Some(&w), 1700);
     daemon.assert_success();
     assert_eq!(daemon.summary_value("ticks"), 1700.0, "{}", daemon.stdout);
 }

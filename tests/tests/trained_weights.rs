@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use gaitd_e2e::{scenario, unique_prefix, workspace_root, Proc, Scratch};
+use gaitd_e2e::{policy_walk, unique_prefix, workspace_root, Proc, Scratch};
 
 fn committed() -> PathBuf {
     workspace_root().join("weights/trained")
@@ -33,35 +33,8 @@ fn the_committed_weights_are_trained_in_the_current_format() {
 #[test]
 fn the_daemon_defaults_to_the_committed_weights_and_walks_on_them() {
     let _x = gaitd_e2e::exclusive();
-    let prefix = unique_prefix("trained");
-    let sim = Proc::spawn(
-        "gaitd-sim",
-        &[
-            "--lockstep",
-            "--prefix",
-            &prefix,
-            "--scenario",
-            &scenario("walk_push.toml"),
-        ],
-    );
     // No --weights and no GAITD_WEIGHTS: the workspace's weights/trained.
-    let daemon = Proc::spawn_env_without(
-        "gaitd",
-        &[
-            "--lockstep",
-            "--prefix",
-            &prefix,
-            "--mode",
-            "policy",
-            "--max-ticks",
-            "2000",
-        ],
-        &[],
-        &["GAITD_WEIGHTS"],
-    );
-    let daemon = daemon.wait(Duration::from_secs(120));
-    sim.signal(libc::SIGTERM);
-    let _ = sim.wait(Duration::from_secs(20));
+    let daemon = policy_walk("trained", None, 2000);
     daemon.assert_success();
     assert_eq!(daemon.summary_value("ticks"), 2000.0, "{}", daemon.stdout);
     assert!(
