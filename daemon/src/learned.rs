@@ -2,7 +2,7 @@
 //! Built once at start-up from the weights and the planner config; `tick` allocates nothing.
 //!
 //! Data flow per tick: LowState + operator command + the gait clock → observation (layout in
-//! `gaitd_weights::obs`) → history → `policy` (cloned policy, fixed gait) or `mppi`
+//! `gaitd_weights::obs`) → the estimator's body velocity written into it → history → `policy` (cloned policy, fixed gait) or `mppi`
 //! (Algorithm 1, gait chosen by the plan) → action in the weights' action space →
 //! `q_des = q_nominal + scale·a` under the weights' Kp and Kd.
 
@@ -185,10 +185,10 @@ impl Learned {
     /// start from a cold plan. The workspace is then fresh (same seed, empty history) with
     /// those costs.
     pub fn warm_up(&mut self, plans: usize) {
-        let o = self.standing_observation();
+        let mut o = self.standing_observation();
         let mut gait = self.default_gait;
         for i in 0..plans {
-            self.model.push_observation(&mut self.ws, &o);
+            self.model.push_observation(&mut self.ws, &mut o);
             let out = self.model.plan(
                 &mut self.ws,
                 &PlanInput {
@@ -260,7 +260,7 @@ impl Learned {
                 last_action: &self.last_action,
             },
         );
-        self.model.push_observation(&mut self.ws, &self.obs);
+        self.model.push_observation(&mut self.ws, &mut self.obs);
     }
 
     /// One plan (modes `mppi` and `shadow`). `deadline_ns` 0 means none. The plan's gait
@@ -417,6 +417,11 @@ mod tests {
                 last_action: &[0.0; ACTION_DIM],
             },
         );
+        // The estimator completes the frame from the (fresh) history.
+        let est = l.model().estimator();
+        let v = est.push(&mut est.state(), &mut want);
+        assert!(v.iter().any(|&x| x != 0.0), "{v:?}");
+        assert_eq!(&l.frame()[obs::slot::BASE_LIN_VEL], &v);
         assert_eq!(l.frame(), &want);
     }
 

@@ -22,13 +22,19 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
         "data/expert/dataset.toml",
         "data/dagger-1/dataset.toml",
         "checkpoints/policy-0.safetensors",
+        "checkpoints/estimator.safetensors",
     ] {
         assert!(out.join(f).exists(), "{f} missing:\n{}", train.stderr);
     }
     let report = std::fs::read_to_string(out.join("report/metrics.md")).unwrap();
     assert!(report.contains("| velocity |"), "{report}");
+    assert!(
+        report.contains("## Estimator") && report.contains("dagger 1 estimator"),
+        "{report}"
+    );
     let d = gaitd_weights::load(&out.join("weights")).unwrap();
     assert_eq!(d.value.outputs(), 4);
+    assert_eq!(d.estimator.outputs(), 3);
     assert!(d.manifest.training.is_some());
     // A second run into the same directory is refused: nothing is overwritten.
     let again = Proc::spawn("gaitd-train", &["run", "--preset", "smoke", "--out", &out_s])

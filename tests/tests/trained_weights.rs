@@ -21,6 +21,10 @@ fn the_committed_weights_are_trained_in_the_current_format() {
         "{t:?}"
     );
     assert!(d.manifest.reward.scales.iter().all(|s| *s > 0.0));
+    // The estimator is there and was measured on held-out episodes.
+    assert_eq!(d.estimator.outputs(), 3);
+    let r2 = t.metrics.get("estimator_r2_vx").copied();
+    assert!(r2.is_some_and(|v| v > 0.5), "estimator R² of vx: {r2:?}");
     // Trained, not the random writer's: the normalisation holds the data's statistics.
     assert!(d
         .manifest

@@ -80,11 +80,16 @@ pub enum WeightsError {
 }
 
 fn version_hint(found: i64) -> &'static str {
-    if found == 1 {
-        " (version 1's value network had one output; version 2 has one per reward term, \
-         plus reward.scales and reward.gamma: retrain or re-export the weights)"
-    } else {
-        ""
+    match found {
+        1 => {
+            " (version 1's value network had one output; version 2 has one per reward term, \
+             plus reward.scales and reward.gamma: retrain or re-export the weights)"
+        }
+        2 => {
+            " (version 2 had no estimator network and no base_lin_vel slot in the frame: \
+             retrain the weights with gaitd-train)"
+        }
+        _ => "",
     }
 }
 

@@ -22,7 +22,8 @@ pub use write::{random, random_manifest, serialise_tensors, write, write_random,
 
 pub const FORMAT: &str = "gaitd-dreamer";
 /// 2: the value net has one output per reward term; `[reward] scales` and `gamma`; `[training]`.
-pub const FORMAT_VERSION: u32 = 2;
+/// 3: the estimator network and the frame's `base_lin_vel` slot.
+pub const FORMAT_VERSION: u32 = 3;
 pub const MANIFEST_FILE: &str = "manifest.toml";
 /// The tensors file name the writers here use.
 pub const TENSORS_FILE: &str = "dreamer.safetensors";
@@ -41,6 +42,7 @@ pub struct Dreamer {
     pub dynamics: Network,
     pub reward: Network,
     pub value: Network,
+    pub estimator: Network,
 }
 
 impl Dreamer {
@@ -50,11 +52,12 @@ impl Dreamer {
             Role::Dynamics => &self.dynamics,
             Role::Reward => &self.reward,
             Role::Value => &self.value,
+            Role::Estimator => &self.estimator,
         }
     }
 
     /// In `Role::ALL` order.
-    pub fn networks(&self) -> [&Network; 4] {
+    pub fn networks(&self) -> [&Network; 5] {
         Role::ALL.map(|r| self.network(r))
     }
 
@@ -74,7 +77,7 @@ impl Dreamer {
             source,
         })?;
         let mut expected = BTreeSet::new();
-        let mut nets = Vec::with_capacity(4);
+        let mut nets = Vec::with_capacity(Role::ALL.len());
         for role in Role::ALL {
             let spec = manifest.network(role).expect("validated");
             let mut layers = Vec::with_capacity(spec.activations.len());
@@ -104,13 +107,15 @@ impl Dreamer {
         if let Some(extra) = names.into_iter().find(|n| !expected.contains(*n)) {
             return Err(WeightsError::UnexpectedTensor { name: extra.into() });
         }
-        let [policy, dynamics, reward, value] = <[Network; 4]>::try_from(nets).expect("four roles");
+        let [policy, dynamics, reward, value, estimator] =
+            <[Network; 5]>::try_from(nets).expect("one network per role");
         Ok(Dreamer {
             manifest,
             policy,
             dynamics,
             reward,
             value,
+            estimator,
         })
     }
 }

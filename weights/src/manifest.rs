@@ -23,7 +23,7 @@ pub struct Manifest {
     pub normalisation: Normalisation,
     pub control: Control,
     pub reward: RewardSpec,
-    /// policy, dynamics, reward and value; no others.
+    /// policy, dynamics, reward, value and estimator; no others.
     pub networks: BTreeMap<String, NetworkSpec>,
     /// What the weights were trained on and how well (informational; random weights omit it).
     #[serde(default, skip_serializing_if = "Option::is_none")]

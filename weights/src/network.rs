@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::manifest::NetworkSpec;
-use crate::obs::{ACTION_DIM, HISTORY, OBS_DIM};
+use crate::obs::{ACTION_DIM, HISTORY, LIN_VEL_DIM, OBS_DIM};
 use crate::REWARD_TERMS;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -55,17 +55,26 @@ impl core::fmt::Display for Activation {
     }
 }
 
-/// The four networks of the dreamer; the role fixes a network's input and output sizes.
+/// The five networks of the dreamer; the role fixes a network's input and output sizes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Role {
     Policy,
     Dynamics,
     Reward,
     Value,
+    /// The history → body linear velocity (the paper's adaptation module), written into the
+    /// frame's `base_lin_vel` slot every tick.
+    Estimator,
 }
 
 impl Role {
-    pub const ALL: [Role; 4] = [Role::Policy, Role::Dynamics, Role::Reward, Role::Value];
+    pub const ALL: [Role; 5] = [
+        Role::Policy,
+        Role::Dynamics,
+        Role::Reward,
+        Role::Value,
+        Role::Estimator,
+    ];
 
     /// The network's name in the manifest and in tensor names.
     pub fn name(self) -> &'static str {
@@ -74,6 +83,7 @@ impl Role {
             Role::Dynamics => "dynamics",
             Role::Reward => "reward",
             Role::Value => "value",
+            Role::Estimator => "estimator",
         }
     }
 
@@ -83,7 +93,7 @@ impl Role {
 
     pub fn inputs(self) -> usize {
         match self {
-            Role::Policy => HISTORY * OBS_DIM,
+            Role::Policy | Role::Estimator => HISTORY * OBS_DIM,
             Role::Dynamics | Role::Reward => OBS_DIM + ACTION_DIM,
             Role::Value => OBS_DIM,
         }
@@ -93,6 +103,7 @@ impl Role {
         match self {
             Role::Policy => ACTION_DIM,
             Role::Dynamics => OBS_DIM,
+            Role::Estimator => LIN_VEL_DIM,
             // One discounted return per reward term, so the planner weighs them with its own α.
             Role::Reward | Role::Value => REWARD_TERMS.len(),
         }
@@ -112,7 +123,7 @@ pub struct Layer {
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Network {
-    /// The role's name: policy, dynamics, reward or value.
+    /// The role's name: policy, dynamics, reward, value or estimator.
     pub name: String,
     pub layers: Vec<Layer>,
 }
@@ -205,8 +216,10 @@ mod tests {
 
     #[test]
     fn role_sizes() {
-        assert_eq!(Role::Policy.inputs(), 2100);
-        assert_eq!(Role::Dynamics.inputs(), 82);
+        assert_eq!(Role::Policy.inputs(), 2190);
+        assert_eq!(Role::Estimator.inputs(), 2190);
+        assert_eq!(Role::Estimator.outputs(), 3);
+        assert_eq!(Role::Dynamics.inputs(), 85);
         assert_eq!(Role::Reward.outputs(), 4);
         assert_eq!(Role::Value.outputs(), 4);
         assert_eq!(Role::from_name("reward"), Some(Role::Reward));

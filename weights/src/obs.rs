@@ -6,12 +6,14 @@ use core::f32::consts::TAU;
 use core::ops::Range;
 
 /// Floats in one observation frame.
-pub const OBS_DIM: usize = 70;
+pub const OBS_DIM: usize = 73;
 /// Frames in the policy's input (oldest first).
 pub const HISTORY: usize = 30;
 pub const ACTION_DIM: usize = 12;
 /// Walk These Ways gait vector (θ1, θ2, θ3).
 pub const GAIT_DIM: usize = 3;
+/// The estimated body-frame linear velocity (vx, vy, vz).
+pub const LIN_VEL_DIM: usize = 3;
 pub const NUM_JOINTS: usize = 12;
 pub const NUM_LEGS: usize = 4;
 
@@ -23,9 +25,13 @@ pub struct ObsField {
     pub size: usize,
 }
 
-const SPEC: [(&str, usize); 12] = [
+/// Fields in a frame.
+const NUM_FIELDS: usize = 13;
+
+const SPEC: [(&str, usize); NUM_FIELDS] = [
     ("projected_gravity", 3),
     ("base_ang_vel", 3),
+    ("base_lin_vel", LIN_VEL_DIM),
     ("command", 3),
     ("gait", GAIT_DIM),
     ("gait_freq", 1),
@@ -38,12 +44,12 @@ const SPEC: [(&str, usize); 12] = [
     ("last_action", ACTION_DIM),
 ];
 
-const fn with_offsets(spec: [(&'static str, usize); 12]) -> [ObsField; 12] {
+const fn with_offsets(spec: [(&'static str, usize); NUM_FIELDS]) -> [ObsField; NUM_FIELDS] {
     let mut out = [ObsField {
         name: "",
         offset: 0,
         size: 0,
-    }; 12];
+    }; NUM_FIELDS];
     let mut offset = 0;
     let mut i = 0;
     while i < spec.len() {
@@ -59,7 +65,7 @@ const fn with_offsets(spec: [(&'static str, usize); 12]) -> [ObsField; 12] {
 }
 
 /// The fields of one frame, in order.
-pub const FIELDS: [ObsField; 12] = with_offsets(SPEC);
+pub const FIELDS: [ObsField; NUM_FIELDS] = with_offsets(SPEC);
 
 /// Each field's range in the frame.
 pub mod slot {
@@ -74,22 +80,25 @@ pub mod slot {
     pub const PROJECTED_GRAVITY: Range<usize> = range(0);
     /// Gyro, rad/s, body frame.
     pub const BASE_ANG_VEL: Range<usize> = range(1);
+    /// Body-frame linear velocity (m/s) as the estimator infers it from the history; no sensor
+    /// measures it, so `build` writes 0 and the estimator fills it in.
+    pub const BASE_LIN_VEL: Range<usize> = range(2);
     /// (vx, vy, yaw_rate).
-    pub const COMMAND: Range<usize> = range(2);
+    pub const COMMAND: Range<usize> = range(3);
     /// (θ1, θ2, θ3).
-    pub const GAIT: Range<usize> = range(3);
-    pub const GAIT_FREQ: Range<usize> = range(4);
-    pub const GAIT_DUTY: Range<usize> = range(5);
+    pub const GAIT: Range<usize> = range(4);
+    pub const GAIT_FREQ: Range<usize> = range(5);
+    pub const GAIT_DUTY: Range<usize> = range(6);
     /// sin(2π·leg phase), FR, FL, RR, RL.
-    pub const CLOCK_SIN: Range<usize> = range(6);
-    pub const CLOCK_COS: Range<usize> = range(7);
+    pub const CLOCK_SIN: Range<usize> = range(7);
+    pub const CLOCK_COS: Range<usize> = range(8);
     /// q − q_nominal.
-    pub const JOINT_POS: Range<usize> = range(8);
-    pub const JOINT_VEL: Range<usize> = range(9);
+    pub const JOINT_POS: Range<usize> = range(9);
+    pub const JOINT_VEL: Range<usize> = range(10);
     /// a_{t−1}.
-    pub const ACTION: Range<usize> = range(10);
+    pub const ACTION: Range<usize> = range(11);
     /// a_{t−2}.
-    pub const LAST_ACTION: Range<usize> = range(11);
+    pub const LAST_ACTION: Range<usize> = range(12);
 }
 
 /// FNV-1a 64 over each field's name bytes and size (u32 LE), then `history` (u32 LE).
@@ -182,12 +191,13 @@ pub fn projected_gravity(quat: [f32; 4]) -> [f32; 3] {
     ]
 }
 
-/// Builds one observation frame. Every non-finite input value (and any value that overflows)
+/// Builds one observation frame (the estimated velocity slot 0: the estimator fills it). Every non-finite input value (and any value that overflows)
 /// is written as 0, so `out` is always finite; a bad quaternion gives gravity (0, 0, −1).
 /// Does not allocate.
 pub fn build(out: &mut [f32; OBS_DIM], inp: &ObsInputs) {
     out[slot::PROJECTED_GRAVITY].copy_from_slice(&projected_gravity(inp.imu_quat));
     out[slot::BASE_ANG_VEL].copy_from_slice(&inp.gyro);
+    out[slot::BASE_LIN_VEL].fill(0.0);
     out[slot::COMMAND].copy_from_slice(&inp.command);
     out[slot::GAIT].copy_from_slice(&inp.gait);
     out[slot::GAIT_FREQ.start] = inp.gait_freq_hz;
@@ -261,7 +271,8 @@ mod tests {
             next += f.size;
         }
         assert_eq!(next, OBS_DIM);
-        assert_eq!(slot::GAIT, 9..12);
+        assert_eq!(slot::GAIT, 12..15);
+        assert_eq!(slot::BASE_LIN_VEL, 6..9);
         assert_eq!(slot::LAST_ACTION.end, OBS_DIM);
         assert_eq!(field("joint_pos"), Some(slot::JOINT_POS));
         assert_eq!(field("nope"), None);
@@ -278,7 +289,7 @@ mod tests {
         assert_ne!(layout_hash(&resized, HISTORY), OBS_LAYOUT_HASH);
         assert_ne!(layout_hash(&FIELDS, HISTORY + 1), OBS_LAYOUT_HASH);
         // A tripwire: a new layout refuses every stored weights file (and README names the hash).
-        assert_eq!(OBS_LAYOUT_HASH, 0xa926_b90f_dc4c_0483);
+        assert_eq!(OBS_LAYOUT_HASH, 0x28d7_c6fe_a15b_d3ad);
     }
 
     #[test]

@@ -84,7 +84,7 @@ pub fn random(seed: u64, hidden: &[usize]) -> Result<Dreamer, WeightsError> {
     let manifest = random_manifest(hidden);
     manifest.validate()?;
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
-    let [policy, dynamics, reward, value] = Role::ALL.map(|role| {
+    let [policy, dynamics, reward, value, estimator] = Role::ALL.map(|role| {
         let spec = manifest.network(role).expect("random_manifest has every role");
         random_network(&mut rng, role, spec)
     });
@@ -94,6 +94,7 @@ pub fn random(seed: u64, hidden: &[usize]) -> Result<Dreamer, WeightsError> {
         dynamics,
         reward,
         value,
+        estimator,
     })
 }
 
@@ -131,7 +132,7 @@ pub fn write_random(dir: &Path, seed: u64, hidden: &[usize]) -> Result<Summary, 
     let d = random(seed, hidden)?;
     let tensors_bytes = write_counted(dir, &d.manifest, &d.networks())?;
     Ok(Summary {
-        networks: 4,
+        networks: Role::ALL.len(),
         parameters: d.networks().iter().map(|n| n.parameters()).sum(),
         tensors_bytes,
     })

@@ -23,7 +23,7 @@ fn random_then_check_succeeds() {
     assert!(out.status.success(), "{out:?}");
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(
-        text.contains("4 networks") && text.contains("parameters") && text.contains("bytes"),
+        text.contains("5 networks") && text.contains("parameters") && text.contains("bytes"),
         "{text}"
     );
 
@@ -31,7 +31,7 @@ fn random_then_check_succeeds() {
     assert_eq!(out.status.code(), Some(0), "{out:?}");
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(
-        text.contains("2100 → 64 → 32 → 12") && text.contains("elu,elu,identity"),
+        text.contains("2190 → 64 → 32 → 12") && text.contains("elu,elu,identity"),
         "{text}"
     );
     assert!(

@@ -201,15 +201,15 @@ fn unknown_activation_is_a_parse_error_naming_it() {
 fn wrong_network_size_is_named() {
     let s = Scratch::new("wrong_network_size");
     let dir = weights(&s);
-    edit_manifest(&dir, |m| m.networks.get_mut("value").unwrap().sizes[0] = 69);
+    edit_manifest(&dir, |m| m.networks.get_mut("value").unwrap().sizes[0] = 72);
     let e = load(&dir).unwrap_err();
     let m = message(&e);
     assert!(
-        matches!(&e, WeightsError::NetworkSize { network, expected, found: 69, .. } if network == "value" && expected == "70"),
+        matches!(&e, WeightsError::NetworkSize { network, expected, found: 72, .. } if network == "value" && expected == "73"),
         "{e:?}"
     );
     assert!(
-        m.contains("network value") && m.contains("input size is 69, expected 70"),
+        m.contains("network value") && m.contains("input size is 72, expected 73"),
         "{m}"
     );
 }
@@ -294,15 +294,15 @@ fn unknown_manifest_field_is_named() {
 fn std_not_positive_is_named() {
     let s = Scratch::new("std_not_positive");
     let dir = weights(&s);
-    edit_manifest(&dir, |m| m.normalisation.obs_std[22] = 0.0);
+    edit_manifest(&dir, |m| m.normalisation.obs_std[25] = 0.0);
     let e = load(&dir).unwrap_err();
     let m = message(&e);
     assert!(
-        matches!(&e, WeightsError::InvalidValue { field, .. } if field.starts_with("normalisation.obs_std[22]")),
+        matches!(&e, WeightsError::InvalidValue { field, .. } if field.starts_with("normalisation.obs_std[25]")),
         "{e:?}"
     );
     assert!(
-        m.contains("normalisation.obs_std[22] (joint_pos[0])") && m.contains("must be > 0"),
+        m.contains("normalisation.obs_std[25] (joint_pos[0])") && m.contains("must be > 0"),
         "{m}"
     );
 }
@@ -350,25 +350,25 @@ fn wrong_format_and_version_are_named() {
     let dir = weights(&s);
     // A newer version's extra fields must not hide the version.
     edit_manifest_text(&dir, |t| {
-        assert!(t.contains("format_version = 2\n"), "{t}");
-        t.replace("format_version = 2", "format_version = 3\nquantised = true")
+        assert!(t.contains("format_version = 3\n"), "{t}");
+        t.replace("format_version = 3", "format_version = 4\nquantised = true")
     });
     let e = load(&dir).unwrap_err();
     assert!(
         matches!(
             e,
             WeightsError::FormatVersion {
-                found: 3,
-                supported: 2
+                found: 4,
+                supported: 3
             }
         ),
         "{e:?}"
     );
-    assert!(message(&e).contains("format_version is 3"), "{e}");
+    assert!(message(&e).contains("format_version is 4"), "{e}");
 
     // Version 1 (one value output, no scales or gamma) is named as such, not as missing fields.
     edit_manifest_text(&dir, |t| {
-        t.replace("format_version = 3\nquantised = true", "format_version = 1")
+        t.replace("format_version = 4\nquantised = true", "format_version = 1")
             .replace("\ngamma = 0.99\n", "\n")
     });
     let e = load(&dir).unwrap_err();
@@ -377,7 +377,7 @@ fn wrong_format_and_version_are_named() {
             e,
             WeightsError::FormatVersion {
                 found: 1,
-                supported: 2
+                supported: 3
             }
         ),
         "{e:?}"
@@ -388,6 +388,19 @@ fn wrong_format_and_version_are_named() {
         "{m}"
     );
     edit_manifest_text(&dir, |t| t.replace("format_version = 1", "format_version = 2"));
+    let e = load(&dir).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            WeightsError::FormatVersion {
+                found: 2,
+                supported: 3
+            }
+        ),
+        "{e:?}"
+    );
+    assert!(message(&e).contains("no estimator"), "{e}");
+    edit_manifest_text(&dir, |t| t.replace("format_version = 2", "format_version = 3"));
 
     edit_manifest_text(&dir, |t| t.replace("\"gaitd-dreamer\"", "\"onnx\""));
     let e = load(&dir).unwrap_err();
@@ -518,22 +531,22 @@ fn training_table_is_optional_checked_and_closed() {
 fn field_list_mismatch_names_the_first_differing_field() {
     let s = Scratch::new("field_mismatch");
     let dir = weights(&s);
-    edit_manifest(&dir, |m| m.observation.fields[4].name = "gait_frequency".into());
+    edit_manifest(&dir, |m| m.observation.fields[5].name = "gait_frequency".into());
     let e = load(&dir).unwrap_err();
-    assert!(matches!(e, WeightsError::FieldMismatch { index: 4, .. }), "{e:?}");
+    assert!(matches!(e, WeightsError::FieldMismatch { index: 5, .. }), "{e:?}");
     let m = message(&e);
     assert!(
-        m.contains("fields[4] is gait_frequency (size 1)") && m.contains("gait_freq (size 1)"),
+        m.contains("fields[5] is gait_frequency (size 1)") && m.contains("gait_freq (size 1)"),
         "{m}"
     );
 
     edit_manifest(&dir, |m| {
-        m.observation.fields[4].name = "gait_freq".into();
+        m.observation.fields[5].name = "gait_freq".into();
         m.observation.fields.pop();
     });
     let e = load(&dir).unwrap_err();
     assert!(
-        matches!(e, WeightsError::FieldMismatch { index: 11, .. }),
+        matches!(e, WeightsError::FieldMismatch { index: 12, .. }),
         "{e:?}"
     );
     assert!(message(&e).contains("missing"), "{e}");

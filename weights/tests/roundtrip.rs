@@ -29,12 +29,12 @@ fn random_weights_load_back_equal() {
         std::fs::metadata(dir.join(TENSORS_FILE)).unwrap().len()
     );
 
-    // The paper's policy: 2100 → 256 → 128 → 12.
-    let policy = (2100 * 256 + 256) + (256 * 128 + 128) + (128 * 12 + 12);
+    // The paper's policy: 2190 → 256 → 128 → 12.
+    let policy = (2190 * 256 + 256) + (256 * 128 + 128) + (128 * 12 + 12);
     assert_eq!(loaded.policy.parameters(), policy);
     let total: usize = loaded.networks().iter().map(|n| n.parameters()).sum();
     assert_eq!(summary.parameters, total);
-    assert_eq!(summary.networks, 4);
+    assert_eq!(summary.networks, 5);
 
     for net in loaded.networks() {
         let x: Vec<f32> = (0..net.inputs()).map(|i| ((i % 17) as f32 - 8.0) * 0.3).collect();
@@ -48,7 +48,8 @@ fn random_weights_load_back_equal() {
     assert_eq!(loaded.value.outputs(), 4, "one return per reward term");
     let r = &loaded.manifest.reward;
     assert_eq!((r.scales.as_slice(), r.gamma), (&[1.0; 4][..], 0.99));
-    assert_eq!(loaded.manifest.format_version, 2);
+    assert_eq!(loaded.manifest.format_version, 3);
+    assert_eq!(loaded.estimator.outputs(), 3, "body linear velocity");
     assert!(loaded.manifest.training.is_none());
     assert_eq!(loaded.policy.layers[2].activation, Activation::Identity);
     assert_eq!(loaded.policy.layers[0].activation, Activation::Elu);
@@ -57,7 +58,7 @@ fn random_weights_load_back_equal() {
         .layers
         .iter()
         .all(|l| l.bias.iter().all(|&b| b == 0.0)));
-    let bound = (6.0f32 / (2100.0 + 256.0)).sqrt();
+    let bound = (6.0f32 / (2190.0 + 256.0)).sqrt();
     assert!(loaded.policy.layers[0].weight.iter().all(|w| w.abs() <= bound));
 }
 
@@ -104,7 +105,12 @@ fn general_writer_round_trips_any_order_and_values() {
     m.networks.get_mut("value").unwrap().activations[1] = Activation::Tanh;
 
     let dir = s.join("trained");
-    write(&dir, &m, &[&value, &d.reward, &d.policy, &d.dynamics]).unwrap();
+    write(
+        &dir,
+        &m,
+        &[&value, &d.reward, &d.estimator, &d.policy, &d.dynamics],
+    )
+    .unwrap();
     let back = load(&dir).unwrap();
     assert_eq!(back.value, value);
     assert_eq!(back.policy, d.policy);
@@ -140,7 +146,12 @@ fn writer_refuses_inconsistent_networks_and_leaves_nothing() {
         "{e:?}"
     );
 
-    let e = write(&dir, &d.manifest, &[&d.policy, &d.dynamics, &d.reward]).unwrap_err();
+    let e = write(
+        &dir,
+        &d.manifest,
+        &[&d.policy, &d.dynamics, &d.reward, &d.estimator],
+    )
+    .unwrap_err();
     assert!(
         matches!(&e, WeightsError::MissingNetwork { name } if name == "value"),
         "{e:?}"
@@ -149,7 +160,14 @@ fn writer_refuses_inconsistent_networks_and_leaves_nothing() {
     let e = write(
         &dir,
         &d.manifest,
-        &[&d.policy, &d.dynamics, &d.reward, &d.value, &d.value],
+        &[
+            &d.policy,
+            &d.dynamics,
+            &d.reward,
+            &d.value,
+            &d.estimator,
+            &d.value,
+        ],
     )
     .unwrap_err();
     assert!(
@@ -161,7 +179,12 @@ fn writer_refuses_inconsistent_networks_and_leaves_nothing() {
         name: "critic".into(),
         ..d.value.clone()
     };
-    let e = write(&dir, &d.manifest, &[&d.policy, &d.dynamics, &d.reward, &critic]).unwrap_err();
+    let e = write(
+        &dir,
+        &d.manifest,
+        &[&d.policy, &d.dynamics, &d.reward, &critic, &d.estimator],
+    )
+    .unwrap_err();
     assert!(
         matches!(&e, WeightsError::UnknownNetwork { name } if name == "critic"),
         "{e:?}"
@@ -169,12 +192,22 @@ fn writer_refuses_inconsistent_networks_and_leaves_nothing() {
 
     let mut value = d.value.clone();
     value.layers[0].weight.pop();
-    let e = write(&dir, &d.manifest, &[&d.policy, &d.dynamics, &d.reward, &value]).unwrap_err();
+    let e = write(
+        &dir,
+        &d.manifest,
+        &[&d.policy, &d.dynamics, &d.reward, &value, &d.estimator],
+    )
+    .unwrap_err();
     assert!(matches!(&e, WeightsError::InvalidValue { .. }), "{e:?}");
 
     let mut value = d.value.clone();
     value.layers[1].weight[0] = f32::NAN;
-    let e = write(&dir, &d.manifest, &[&d.policy, &d.dynamics, &d.reward, &value]).unwrap_err();
+    let e = write(
+        &dir,
+        &d.manifest,
+        &[&d.policy, &d.dynamics, &d.reward, &value, &d.estimator],
+    )
+    .unwrap_err();
     assert!(matches!(&e, WeightsError::NonFinite { index: 0, .. }), "{e:?}");
 
     let mut value = d.value.clone();
@@ -188,7 +221,12 @@ fn writer_refuses_inconsistent_networks_and_leaves_nothing() {
             bias: vec![0.0; 32],
         },
     );
-    let e = write(&dir, &d.manifest, &[&d.policy, &d.dynamics, &d.reward, &value]).unwrap_err();
+    let e = write(
+        &dir,
+        &d.manifest,
+        &[&d.policy, &d.dynamics, &d.reward, &value, &d.estimator],
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("takes 3 inputs"), "{e}");
 
     assert!(!dir.exists());

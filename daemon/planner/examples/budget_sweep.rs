@@ -31,7 +31,7 @@ fn main() {
         let mut ws = model.workspace();
         let mut t: Vec<u64> = Vec::new();
         for i in 0..3000 {
-            model.push_observation(&mut ws, &o);
+            model.push_observation(&mut ws, &mut o);
             let out = model.plan(
                 &mut ws,
                 &PlanInput {

@@ -5,7 +5,9 @@
 //! calls it on the control thread, after its CPU pinning and real-time priority), for a
 //! ladder of budgets with the profile's horizon fixed ([`LADDER`], each rung about 1.3–1.5×
 //! the work of the one below). It keeps the largest rung whose p99.9 plan time stays within
-//! the limit (the daemon's is a share of the control period):
+//! the limit (the daemon's is a share of the control period). A plan's time here is what a
+//! tick computes: the estimator and the history update (`Model::push_observation`), then the
+//! plan:
 //!
 //! 1. **Probe, upwards.** Each rung plans [`CalibrationSpec::probe_plans`] times (after two
 //!    warm-up plans); the climb stops at the first rung whose median is over the limit.
@@ -361,21 +363,25 @@ fn time_plans(models: &[&Model], obs: &[f32; OBS_DIM], run: &Run, pace: Pacing) 
             break;
         }
         let l = &mut lanes[i];
-        l.model.push_observation(&mut l.ws, obs);
+        let mut frame = *obs;
+        // A tick's compute is the estimator and the history, then the plan: time them together.
+        let t0 = (pace.now)();
+        l.model.push_observation(&mut l.ws, &mut frame);
         let out = l.model.plan(
             &mut l.ws,
             &PlanInput {
-                obs,
+                obs: &frame,
                 clock_phase: (l.planned as f32 * 0.013).fract(),
                 gait_prev: l.gait,
                 deadline_ns: 0,
             },
         );
+        let took = (pace.now)().saturating_sub(t0);
         l.gait = out.gait;
         l.planned += 1;
         if l.planned > run.warm {
-            l.times.push(out.timings.total_ns);
-            if out.timings.total_ns > run.limit_ns {
+            l.times.push(took);
+            if took > run.limit_ns {
                 l.over += 1;
             }
         }

@@ -5,6 +5,7 @@
 
 pub mod calibrate;
 pub mod config;
+pub mod estimator;
 mod model;
 
 pub use calibrate::{Calibration, CalibrationSpec};
@@ -12,6 +13,7 @@ pub use config::{
     Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, PlannerSection,
     DEFAULT_CALIBRATION_SHARE, MAX_HORIZON,
 };
+pub use estimator::{Estimator, EstimatorState, MAX_ESTIMATE};
 pub use model::{
     monotonic_ns, Costs, Fallback, Model, PlanInput, PlanOutput, PlanTimings, PlannerError, Workspace, D,
     GAMMA_TOLERANCE,

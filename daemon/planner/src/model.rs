@@ -13,6 +13,7 @@ use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use crate::config::{Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, MAX_HORIZON};
+use crate::estimator::{Estimator, EstimatorState};
 
 /// Values sampled per step: the joint action and the gait vector.
 pub const D: usize = A + G;
@@ -110,7 +111,7 @@ struct Networks {
     /// new frame (computed once, when the frame arrives); `policy_tails[k − 1]` applies the
     /// last k frame blocks to a copy's k predicted frames at warm-start step k; the products
     /// of the real frames are summed from the ring. Exact by linearity, and each tick streams
-    /// the 2100-input layer once instead of once per step.
+    /// the 2190-input layer once instead of once per step.
     policy_frames: Mlp,
     policy_tails: Vec<Mlp>,
     /// The policy after its first layer.
@@ -123,6 +124,8 @@ struct Networks {
 #[derive(Clone)]
 pub struct Model {
     cfg: PlannerConfig,
+    /// Fills each frame's estimated velocity before the frame enters the history.
+    estimator: Estimator,
     kernel: Kernel,
     nets: Arc<Networks>,
     policy_b1: Vec<f32>,
@@ -141,6 +144,7 @@ pub struct Model {
 /// Everything one plan writes, sized once for the model's config.
 pub struct Workspace {
     rng: Xoshiro256PlusPlus,
+    est: EstimatorState,
     /// Candidate trajectories `[C][H][D]`: the `M` samples, then the `Mπ` policy copies.
     xs: Box<[f32]>,
     returns: Box<[f32]>,
@@ -312,7 +316,7 @@ fn activation(a: Activation) -> MlpActivation {
     }
 }
 
-fn pack_layers(
+pub(crate) fn pack_layers(
     name: &'static str,
     layers: &[gaitd_weights::Layer],
     kernel: Kernel,
@@ -420,7 +424,7 @@ impl Model {
                 dreamer.policy.layers.len()
             )));
         }
-        // Row (t, o) of the per-frame matrix is W₁[o][70t .. 70t + 70].
+        // Row (t, o) of the per-frame matrix is W₁[o][Ot .. Ot + O].
         let mut by_frame = vec![0.0; L * hid * O];
         for t in 0..L {
             for o in 0..hid {
@@ -431,7 +435,7 @@ impl Model {
         let policy_frames = linear("policy", O, L * hid, &by_frame, kernel)?;
         let mut policy_tails = Vec::with_capacity(cfg.horizon);
         for k in 1..cfg.horizon.max(1) {
-            // The last k frame blocks: columns 70(30 − k) .. 2100.
+            // The last k frame blocks: columns O(L − k) .. L·O.
             let mut tail = vec![0.0; hid * k * O];
             for o in 0..hid {
                 let row = &first.weight[o * L * O..(o + 1) * L * O];
@@ -453,6 +457,7 @@ impl Model {
             value: pack("value", &dreamer.value, kernel)?,
         };
         Ok(Model {
+            estimator: Estimator::new(&dreamer.estimator, &m.normalisation, kernel)?,
             kernel,
             nets: Arc::new(nets),
             policy_b1: first.bias.clone(),
@@ -513,6 +518,7 @@ impl Model {
         let nets = &self.nets;
         Workspace {
             rng: Xoshiro256PlusPlus::seed_from_u64(c.seed),
+            est: self.estimator.state(),
             xs: vec![0.0; cands * h * D].into_boxed_slice(),
             returns: vec![0.0; cands].into_boxed_slice(),
             order: (0..cands as u32).collect(),
@@ -544,10 +550,17 @@ impl Model {
         }
     }
 
-    /// Appends the current raw observation to the history: its normalised frame's products
-    /// with every frame block of the policy's first layer. Until `L` frames have arrived the
-    /// oldest slots repeat the first one.
-    pub fn push_observation(&self, ws: &mut Workspace, o: &[f32; O]) {
+    /// The estimator this model fills frames with.
+    pub fn estimator(&self) -> &Estimator {
+        &self.estimator
+    }
+
+    /// Completes the current raw observation with the estimator's velocity (written into
+    /// `o`'s `base_lin_vel` slot, so the caller plans from the same frame) and appends it to
+    /// the history: its normalised frame's products with every frame block of the policy's
+    /// first layer. Until `L` frames have arrived the oldest slots repeat the first one.
+    pub fn push_observation(&self, ws: &mut Workspace, o: &mut [f32; O]) {
+        self.estimator.push(&mut ws.est, o);
         let first = !ws.has_history;
         ws.has_history = true;
         self.normalise(o, &mut ws.frame);
@@ -598,6 +611,7 @@ impl Model {
 
     /// Forgets the history and the previous plan (after the robot was stopped).
     pub fn reset(&self, ws: &mut Workspace) {
+        self.estimator.reset(&mut ws.est);
         ws.has_history = false;
         ws.have_prev = false;
     }
@@ -1130,7 +1144,7 @@ mod tests {
         let mut history = Vec::new();
         for i in 0..33 {
             o[slot::JOINT_POS][i % 12] = 0.1 * (i % 5) as f32;
-            model.push_observation(&mut ws, &o);
+            model.push_observation(&mut ws, &mut o);
             let mut f = [0.0; O];
             model.normalise(&o, &mut f);
             history.extend_from_slice(&f);

@@ -36,10 +36,10 @@ fn input(o: &[f32; OBS_DIM]) -> PlanInput<'_> {
 
 fn run(model: &Model, ticks: usize) -> Vec<([f32; ACTION_DIM], [f32; 3])> {
     let mut ws = model.workspace();
-    let o = observation();
+    let mut o = observation();
     (0..ticks)
         .map(|_| {
-            model.push_observation(&mut ws, &o);
+            model.push_observation(&mut ws, &mut o);
             let out = model.plan(&mut ws, &input(&o));
             (out.action, out.gait)
         })
@@ -136,8 +136,8 @@ fn reads_of_one_plan_with(
     let model = Model::new(&d, cfg).unwrap();
     let mut ws = model.workspace();
     ws.set_clock(counting_clock);
-    let o = observation();
-    model.push_observation(&mut ws, &o);
+    let mut o = observation();
+    model.push_observation(&mut ws, &mut o);
     READS.with(|r| r.set(0));
     let mut inp = input(&o);
     inp.deadline_ns = deadline_ns;
@@ -185,8 +185,8 @@ fn an_inflated_cost_estimate_recovers_instead_of_falling_back_forever() {
     let d = gaitd_weights::random(6, &[64, 32]).unwrap();
     let model = Model::new(&d, small()).unwrap();
     let mut ws = model.workspace();
-    let o = observation();
-    model.push_observation(&mut ws, &o);
+    let mut o = observation();
+    model.push_observation(&mut ws, &mut o);
     model.plan(&mut ws, &input(&o));
     let real = ws.costs();
     // As if the machine had been 200× slower for a while.
@@ -198,7 +198,7 @@ fn an_inflated_cost_estimate_recovers_instead_of_falling_back_forever() {
     });
     let mut outcomes = Vec::new();
     for _ in 0..300 {
-        model.push_observation(&mut ws, &o);
+        model.push_observation(&mut ws, &mut o);
         let mut inp = input(&o);
         // Ten times what the plan really needs.
         inp.deadline_ns = gaitd_planner::monotonic_ns()
@@ -222,8 +222,8 @@ fn the_paper_profile_plans_with_finite_outputs() {
     let d = gaitd_weights::random(5, &[256, 128]).unwrap();
     let model = Model::new(&d, PlannerConfig::paper()).unwrap();
     let mut ws = model.workspace();
-    let o = observation();
-    model.push_observation(&mut ws, &o);
+    let mut o = observation();
+    model.push_observation(&mut ws, &mut o);
     let out = model.plan(&mut ws, &input(&o));
     assert_eq!(out.iterations, 6);
     assert_eq!(out.fallback, Fallback::None);
@@ -264,7 +264,7 @@ fn the_factored_first_policy_layer_equals_the_whole_policy() {
             *v = ((i * 7 + j) % 11) as f32 * 0.05 - 0.25;
         }
         o[slot::JOINT_VEL][i % 12] = 1.5;
-        model.push_observation(&mut ws, &o);
+        model.push_observation(&mut ws, &mut o);
         pushed.push(o);
         let fast = model.policy_action(&mut ws);
         let reference = policy_reference(&d, &model, &pushed);
@@ -277,8 +277,8 @@ fn the_factored_first_policy_layer_equals_the_whole_policy() {
     }
     // A fresh history (after reset) starts again from one repeated frame.
     model.reset(&mut ws);
-    let o = observation();
-    model.push_observation(&mut ws, &o);
+    let mut o = observation();
+    model.push_observation(&mut ws, &mut o);
     let (a, b) = (model.policy_action(&mut ws), policy_reference(&d, &model, &[o]));
     assert!(a
         .iter()
@@ -291,8 +291,8 @@ fn a_plan_past_its_deadline_falls_back_to_the_policy_action() {
     let d = gaitd_weights::random(6, &[256, 128]).unwrap();
     let model = Model::new(&d, small()).unwrap();
     let mut ws = model.workspace();
-    let o = observation();
-    model.push_observation(&mut ws, &o);
+    let mut o = observation();
+    model.push_observation(&mut ws, &mut o);
     let mut inp = input(&o);
     inp.deadline_ns = 1;
     let out = model.plan(&mut ws, &inp);
@@ -314,11 +314,11 @@ fn a_tick_with_no_time_left_sends_the_previous_plans_next_action_at_once() {
     )
     .unwrap();
     let mut ws = model.workspace();
-    let o = observation();
-    model.push_observation(&mut ws, &o);
+    let mut o = observation();
+    model.push_observation(&mut ws, &mut o);
     let first = model.plan(&mut ws, &input(&o));
     assert_eq!(first.fallback, Fallback::None);
-    model.push_observation(&mut ws, &o);
+    model.push_observation(&mut ws, &mut o);
     let mut inp = input(&o);
     inp.deadline_ns = 1;
     let late = model.plan(&mut ws, &inp);
@@ -340,7 +340,7 @@ fn garbage_observations_give_a_finite_fallback_not_a_panic() {
     for bad in [f32::NAN, f32::INFINITY, 1e30] {
         let mut o = observation();
         o[slot::JOINT_VEL].fill(bad);
-        model.push_observation(&mut ws, &o);
+        model.push_observation(&mut ws, &mut o);
         let out = model.plan(&mut ws, &input(&o));
         assert!(
             out.action.iter().all(|a| a.is_finite()),
@@ -501,8 +501,8 @@ fn best_return(d: &Dreamer, alphas: [f32; 6]) -> f32 {
     let cfg = PlannerConfig { alphas, ..small() };
     let model = Model::new(d, cfg).unwrap();
     let mut ws = model.workspace();
-    let o = observation();
-    model.push_observation(&mut ws, &o);
+    let mut o = observation();
+    model.push_observation(&mut ws, &mut o);
     let out = model.plan(&mut ws, &input(&o));
     assert_eq!(out.fallback, Fallback::None);
     out.best_return

@@ -136,10 +136,15 @@ fn main() -> Result<()> {
     }
 
     // 2. Kernels.
-    let shapes: [(&str, &[usize], usize); 3] = [
-        ("dynamics 82-256-128-70, batch 530", &[82, 256, 128, 70], 530),
-        ("dynamics 82-256-128-70, batch 64", &[82, 256, 128, 70], 64),
-        ("policy 2100-256-128-12, batch 30", &[2100, 256, 128, 12], 30),
+    let shapes: [(&str, &[usize], usize); 4] = [
+        ("dynamics 85-256-128-73, batch 530", &[85, 256, 128, 73], 530),
+        ("dynamics 85-256-128-73, batch 64", &[85, 256, 128, 73], 64),
+        ("policy 2190-256-128-12, batch 30", &[2190, 256, 128, 12], 30),
+        (
+            "estimator 2190-256-128-3, batch 1 (per tick)",
+            &[2190, 256, 128, 3],
+            1,
+        ),
     ];
     let widest = peaks.iter().filter_map(|p| p.1).fold(0.0, f64::max);
     for kernel in [Kernel::Scalar, Kernel::Glam, Kernel::Avx2, Kernel::Avx512] {

@@ -15,6 +15,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use gaitd_planner::{Model, PlanInput, PlannerConfig};
+use gaitd_weights::obs::OBS_DIM;
 use gaitd_weights::Dreamer;
 
 use crate::plans::{observation, Percentiles};
@@ -101,18 +102,20 @@ pub fn measure(
         },
     )?;
     let mut ws = model.workspace();
-    let o = observation();
-    let input = |deadline_ns| PlanInput {
-        obs: &o,
-        clock_phase: 0.0,
-        gait_prev: [0.5, 0.0, 0.0],
-        deadline_ns,
-    };
+    let mut o = observation();
+    fn input(o: &[f32; OBS_DIM], deadline_ns: u64) -> PlanInput<'_> {
+        PlanInput {
+            obs: o,
+            clock_phase: 0.0,
+            gait_prev: [0.5, 0.0, 0.0],
+            deadline_ns,
+        }
+    }
     // Undisturbed median, and the piece costs the deadline checks start from.
     let mut t: Vec<u64> = (0..30)
         .map(|_| {
-            model.push_observation(&mut ws, &o);
-            model.plan(&mut ws, &input(0)).timings.total_ns
+            model.push_observation(&mut ws, &mut o);
+            model.plan(&mut ws, &input(&o, 0)).timings.total_ns
         })
         .collect();
     t.sort_unstable();
@@ -128,9 +131,9 @@ pub fn measure(
     };
     let mut overrun = Vec::with_capacity(plans);
     for _ in 0..plans {
-        model.push_observation(&mut ws, &o);
+        model.push_observation(&mut ws, &mut o);
         let deadline = gaitd_planner::monotonic_ns() + budget_ns;
-        let out = model.plan(&mut ws, &input(deadline));
+        let out = model.plan(&mut ws, &input(&o, deadline));
         overrun.push(-out.slack_ns);
         // Idle as long as the plan worked: the bursts fall at other points of the next plan,
         // and the two SCHED_FIFO threads stay well under the kernel's real-time throttling

@@ -49,7 +49,7 @@ pub fn observation() -> [f32; OBS_DIM] {
 pub fn time_plans(dreamer: &Dreamer, cfg: PlannerConfig, n: usize) -> Result<PlanResult> {
     let model = Model::new(dreamer, cfg)?;
     let mut ws = model.workspace();
-    let o = observation();
+    let mut o = observation();
     let mut gait = [0.5, 0.0, 0.0];
     let mut t = [
         Vec::with_capacity(n),
@@ -58,7 +58,7 @@ pub fn time_plans(dreamer: &Dreamer, cfg: PlannerConfig, n: usize) -> Result<Pla
         Vec::with_capacity(n),
     ];
     for i in 0..n + 5 {
-        model.push_observation(&mut ws, &o);
+        model.push_observation(&mut ws, &mut o);
         let out = model.plan(
             &mut ws,
             &PlanInput {

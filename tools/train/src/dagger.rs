@@ -82,8 +82,8 @@ impl Learner for Clone {
         let prev = k.prev_executed.map(|v| v as f32);
         self.last_action = self.action;
         self.action = prev;
-        let f = frames::build(&raw_tick(k, &self.action, &self.last_action), &self.q_nominal);
-        self.model.push_observation(&mut self.ws, &f);
+        let mut f = frames::build(&raw_tick(k, &self.action, &self.last_action), &self.q_nominal);
+        self.model.push_observation(&mut self.ws, &mut f);
         let own = self.model.policy_action(&mut self.ws);
         let b = self.beta;
         std::array::from_fn(|j| ((1.0 - b) * own[j] + b * k.action[j] as f32) as f64)

@@ -55,6 +55,12 @@ pub fn manifest(p: &Preset, c: &Corpus, m: &Metrics) -> gaitd_weights::Manifest 
         put(&format!("reward_r2_{t}"), m.reward.r2[i]);
         put(&format!("value_r2_{t}"), m.value.r2[i]);
     }
+    for (i, axis) in ["vx", "vy", "vz"].iter().enumerate() {
+        if let (Some(r2), Some(e)) = (m.estimator_final_r2.get(i), m.estimator_final_rmse.get(i)) {
+            put(&format!("estimator_r2_{axis}"), *r2);
+            put(&format!("estimator_rmse_{axis}_m_s"), *e);
+        }
+    }
     man.training = Some(TrainingSpec {
         tool: Some(format!(
             "gaitd-train {} (preset {})",
@@ -78,7 +84,7 @@ fn gaitd_sim_dt() -> f64 {
     1.0 / 330.0
 }
 
-pub fn write(dir: &Path, p: &Preset, c: &Corpus, m: &Metrics, nets: [&Network; 4]) -> Result<()> {
+pub fn write(dir: &Path, p: &Preset, c: &Corpus, m: &Metrics, nets: [&Network; 5]) -> Result<()> {
     let man = manifest(p, c, m);
     gaitd_weights::write(dir, &man, &nets)?;
     Ok(())

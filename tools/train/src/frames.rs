@@ -46,6 +46,15 @@ pub fn build(t: &RawTick, q_nominal: &[f32; NUM_JOINTS]) -> [f32; OBS_DIM] {
     out
 }
 
+/// Every frame's `base_lin_vel` slot of one episode from the estimator, through the planner
+/// crate's implementation from a fresh history: what the daemon computes live.
+pub fn fill_estimates(est: &gaitd_planner::Estimator, frames: &mut [[f32; OBS_DIM]]) {
+    let mut st = est.state();
+    for f in frames.iter_mut() {
+        est.push(&mut st, f);
+    }
+}
+
 /// The policy's input for tick `t` of an episode: frames `t − 29 ..= t`, oldest first, the
 /// first frame repeated before the episode's start (as the planner fills a fresh history).
 /// `frames` are already normalised; `out` is `HISTORY · OBS_DIM` long.

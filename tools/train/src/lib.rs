@@ -1,4 +1,4 @@
-//! The offline half of gaitd: trains the dreamer's four networks from the convex-MPC expert
+//! The offline half of gaitd: trains the dreamer's five networks from the convex-MPC expert
 //! on the CPU (candle) and writes a weights directory the daemon loads. The daemon never links
 //! this crate.
 

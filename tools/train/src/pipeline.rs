@@ -1,4 +1,4 @@
-//! `gaitd-train run`: collect → behaviour cloning → DAgger rounds → dynamics, reward, value →
+//! `gaitd-train run`: collect → estimator → behaviour cloning → DAgger rounds → dynamics, reward, value →
 //! export → report, into a new directory. Every stage is timed.
 
 use std::path::{Path, PathBuf};
@@ -7,9 +7,12 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use gaitd_expert::collect::CollectSize;
 use gaitd_expert::ExpertConfig;
+use gaitd_mlp::Kernel;
+use gaitd_planner::Estimator;
 use gaitd_weights::obs::NUM_JOINTS;
-use gaitd_weights::Dreamer;
-use gaitd_weights::Network;
+use gaitd_weights::obs::{slot, OBS_DIM};
+use gaitd_weights::{Dreamer, Network, Normalisation};
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::dagger::{self, Success};
@@ -62,7 +65,7 @@ impl Preset {
             episode_s: 14.0,
             segment_s: 4.0,
             expert_noise: 0.3,
-            dagger_rounds: 6,
+            dagger_rounds: 8,
             dagger_beta: 0.5,
             dagger_episodes: 24,
             dagger_episode_s: 10.0,
@@ -153,6 +156,11 @@ pub struct Metrics {
     pub dynamics: DynamicsMetrics,
     pub reward: TermMetrics,
     pub value: TermMetrics,
+    /// The estimator's fit on the expert data (held out), and its error on every held-out
+    /// episode at the end (DAgger's states included): R² and RMS m/s of vx, vy, vz.
+    pub estimator: TermMetrics,
+    pub estimator_final_r2: Vec<f64>,
+    pub estimator_final_rmse: Vec<f64>,
     pub stages: Vec<Stage>,
     pub total_s: f64,
 }
@@ -195,14 +203,28 @@ fn summary(name: &str, eps: &[Episode]) -> DataSummary {
     }
 }
 
-/// A dreamer whose policy is `policy` and whose normalisation is the corpus': the clone as the
-/// planner crate runs it. The other three networks are placeholders of the right shape.
-fn clone_dreamer(p: &Preset, c: &Corpus, policy: &Network) -> Result<Dreamer> {
+/// A dreamer whose policy and estimator are these and whose normalisation is the corpus': the
+/// clone as the planner crate runs it. The other three networks are placeholders of the right
+/// shape.
+fn clone_dreamer(p: &Preset, c: &Corpus, policy: &Network, estimator: &Network) -> Result<Dreamer> {
     let mut d = gaitd_weights::random(p.seed, &p.hidden)?;
-    d.manifest.normalisation.obs_mean = c.mean.to_vec();
-    d.manifest.normalisation.obs_std = c.std.to_vec();
+    d.manifest.normalisation = normalisation(c);
     d.policy = policy.clone();
+    d.estimator = estimator.clone();
     Ok(d)
+}
+
+fn normalisation(c: &Corpus) -> Normalisation {
+    Normalisation {
+        obs_mean: c.mean.to_vec(),
+        obs_std: c.std.to_vec(),
+    }
+}
+
+fn fill_estimates(est: &Estimator, episodes: &mut [Episode]) {
+    episodes
+        .par_iter_mut()
+        .for_each(|e| crate::frames::fill_estimates(est, &mut e.frames));
 }
 
 pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
@@ -236,10 +258,46 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     let mut data = vec![summary("expert", &episodes)];
     clock.lap("collect expert data");
 
-    // 2. Behaviour cloning.
+    // 2. The estimator on the expert's data, then every frame completed with its estimate.
     let (train, val) = targets::split(episodes.len(), p.holdout, p.seed);
-    let mut corpus = Corpus::new(std::mem::take(&mut episodes), train, val);
+    let corpus = Corpus::new(std::mem::take(&mut episodes), train, val);
     let ck = |n: &str| out.join("checkpoints").join(format!("{n}.safetensors"));
+    let mut estimator_state = roles::EstimatorNet::new(&p.hidden)?;
+    let (mut estimator_net, estimator_fit) = roles::train_estimator(
+        &corpus,
+        &mut estimator_state,
+        &fit_opts(p, p.model_epochs, 1e-3, p.seed + 50),
+        Some(&ck("estimator")),
+    )?;
+    let mut estimator = Estimator::new(&estimator_net, &normalisation(&corpus), Kernel::best())?;
+    let before = (corpus.mean, corpus.std);
+    let Corpus {
+        mut episodes,
+        train,
+        val,
+        ..
+    } = corpus;
+    fill_estimates(&estimator, &mut episodes);
+    let mut corpus = Corpus::new(episodes, train, val);
+    // Only the estimate's own statistics may change: the estimator read the others.
+    let others_same = (0..OBS_DIM)
+        .filter(|j| !slot::BASE_LIN_VEL.contains(j))
+        .all(|j| corpus.mean[j] == before.0[j] && corpus.std[j] == before.1[j]);
+    if !others_same {
+        bail!("filling in the estimates changed the other slots' normalisation");
+    }
+    eprintln!(
+        "estimator: held-out R² vx {:.3} vy {:.3} vz {:.3}, RMS {:.3} {:.3} {:.3} m/s",
+        estimator_fit.r2[0],
+        estimator_fit.r2[1],
+        estimator_fit.r2[2],
+        estimator_fit.rmse[0],
+        estimator_fit.rmse[1],
+        estimator_fit.rmse[2]
+    );
+    clock.lap("estimator");
+
+    // 3. Behaviour cloning.
     let policy_net = roles::PolicyNet::new(&p.hidden)?;
     let (mut policy, pm) = roles::train_policy(
         &corpus,
@@ -256,11 +314,15 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         p.seed + 1000,
     );
     let expert_check = dagger::expert_results(&specs)?;
-    let check = |policy: &Network, corpus: &Corpus, round: usize| -> Result<Option<Success>> {
+    let check = |policy: &Network,
+                 estimator: &Network,
+                 corpus: &Corpus,
+                 round: usize|
+     -> Result<Option<Success>> {
         if specs.is_empty() {
             return Ok(None);
         }
-        let d = clone_dreamer(p, corpus, policy)?;
+        let d = clone_dreamer(p, corpus, policy, estimator)?;
         let s = dagger::success(&d, &specs, &expert_check)?;
         eprintln!(
             "round {round}: the clone stayed up in {}/{} cells the expert stayed up in; vx error {:.3} (expert {:.3}) m/s where both did",
@@ -270,14 +332,14 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     };
     let mut rounds = vec![Round {
         round: 0,
-        success: check(&policy, &corpus, 0)?,
+        success: check(&policy, &estimator_net, &corpus, 0)?,
         policy: pm,
     }];
     clock.lap("closed-loop check 0");
 
-    // 3. DAgger: the clone drives, the expert labels; aggregate and train on.
+    // 4. DAgger: the clone drives, the expert labels; aggregate and train on.
     for r in 1..=p.dagger_rounds {
-        let d = clone_dreamer(p, &corpus, &policy)?;
+        let d = clone_dreamer(p, &corpus, &policy, &estimator_net)?;
         let model = dagger::model(&d)?;
         let dir = out.join(format!("data/dagger-{r}"));
         let size = CollectSize {
@@ -298,19 +360,29 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         data.push(summary(&format!("dagger-{r}"), &new));
         corpus = corpus.extend(new, p.holdout, p.seed + r as u64);
         clock.lap(&format!("dagger {r} rollouts"));
+        // The estimator trains on the clone's states too (it reads frames without its own
+        // slot), then every frame gets its new estimate, so the policy trains on what it
+        // will be given.
+        let opts = fit_opts(p, p.dagger_epochs, 5e-4, p.seed + 50 + r as u64);
+        let (net, _) = roles::train_estimator(&corpus, &mut estimator_state, &opts, Some(&ck("estimator")))?;
+        estimator_net = net;
+        estimator = Estimator::new(&estimator_net, &normalisation(&corpus), Kernel::best())?;
+        fill_estimates(&estimator, &mut corpus.episodes);
+        corpus.renormalise();
+        clock.lap(&format!("dagger {r} estimator"));
         let opts = fit_opts(p, p.dagger_epochs, 5e-4, p.seed + r as u64);
         let (next, pm) = roles::train_policy(&corpus, &policy_net, &opts, Some(&ck(&format!("policy-{r}"))))?;
         policy = next;
         clock.lap(&format!("dagger {r} training"));
         rounds.push(Round {
             round: r,
-            success: check(&policy, &corpus, r)?,
+            success: check(&policy, &estimator_net, &corpus, r)?,
             policy: pm,
         });
         clock.lap(&format!("closed-loop check {r}"));
     }
 
-    // 4. The planner's models, on everything.
+    // 5. The planner's models, on everything.
     let train_eps: Vec<&Episode> = corpus.train.iter().map(|&i| &corpus.episodes[i]).collect();
     let raw: Vec<[f32; TERMS]> = train_eps
         .iter()
@@ -328,7 +400,8 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     let (value, vm) = roles::train_value(&corpus, &ret, &p.hidden, &opts, Some(&ck("value")))?;
     clock.lap("value");
 
-    // 5. Export and report.
+    // 6. Export and report.
+    let (final_r2, final_rmse) = roles::estimate_error(&corpus);
     let mut metrics = Metrics {
         preset: p.clone(),
         cpu: crate::report::cpu(),
@@ -339,6 +412,9 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         dynamics: dm,
         reward: rm,
         value: vm,
+        estimator: estimator_fit,
+        estimator_final_r2: final_r2,
+        estimator_final_rmse: final_rmse,
         stages: Vec::new(),
         total_s: 0.0,
     };
@@ -348,7 +424,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         p,
         &corpus,
         &metrics,
-        [&policy, &dynamics, &reward, &value],
+        [&policy, &dynamics, &reward, &value, &estimator_net],
     )?;
     clock.lap("export");
     metrics.stages = clock.stages.clone();

@@ -100,6 +100,26 @@ pub fn markdown(m: &Metrics) -> String {
     for (i, t) in gaitd_weights::REWARD_TERMS.iter().enumerate() {
         let _ = writeln!(s, "| {t} | {:.3} | {:.3} |", m.reward.r2[i], m.value.r2[i]);
     }
+    s.push_str(
+        "\n## Estimator (history → body linear velocity, held out)\n\n| data | R² vx | R² vy | R² vz | RMS vx (m/s) | RMS vy | RMS vz |\n|---|---|---|---|---|---|---|\n",
+    );
+    let e = &m.estimator;
+    for (name, r2, rmse) in [
+        ("expert episodes (its training data)", &e.r2, &e.rmse),
+        (
+            "all held-out episodes (DAgger's included)",
+            &m.estimator_final_r2,
+            &m.estimator_final_rmse,
+        ),
+    ] {
+        if r2.len() == 3 && rmse.len() == 3 {
+            let _ = writeln!(
+                s,
+                "| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                r2[0], r2[1], r2[2], rmse[0], rmse[1], rmse[2]
+            );
+        }
+    }
     s.push_str("\n## Stages\n\n| stage | s |\n|---|---|\n");
     for st in &m.stages {
         let _ = writeln!(s, "| {} | {:.1} |", st.name, st.seconds);
@@ -119,15 +139,16 @@ fn losses(path: &Path, m: &Metrics) -> Result<(), Box<dyn std::error::Error>> {
         policy.train.extend(&r.policy.curve.train);
         policy.val.extend(&r.policy.curve.val);
     }
-    let panels: [(&str, &Curve); 4] = [
+    let panels: [(&str, &Curve); 5] = [
+        ("estimator", &m.estimator.curve),
         ("policy (all rounds)", &policy),
         ("dynamics", &m.dynamics.curve),
         ("reward", &m.reward.curve),
         ("value", &m.value.curve),
     ];
-    let root = BitMapBackend::new(path, (1600, 420)).into_drawing_area();
+    let root = BitMapBackend::new(path, (2000, 420)).into_drawing_area();
     root.fill(&WHITE)?;
-    for (area, (name, c)) in root.split_evenly((1, 4)).iter().zip(panels) {
+    for (area, (name, c)) in root.split_evenly((1, 5)).iter().zip(panels) {
         let all: Vec<f64> = c
             .train
             .iter()

@@ -1,5 +1,6 @@
-//! The four networks' training: the data each sees, its loss and its held-out metrics.
+//! The five networks' training: the data each sees, its loss and its held-out metrics.
 //!
+//! - estimator: the 30-frame history without its own slot → body-frame linear velocity (truth);
 //! - policy: the 30-frame history → the expert's action (behaviour cloning; DAgger adds data);
 //! - dynamics: (n(o), a) → Δo of the physical slots, trained one step ahead and on open-loop
 //!   rollouts of the planner's horizon with the grounded slots taken from the data, as the
@@ -19,14 +20,15 @@ use serde::Serialize;
 use crate::dataset::Episode;
 use crate::frames::history_into;
 use crate::mlp::{fit, new_net, predict, tensor, Curve, FitOptions};
-use crate::targets::{Returns, TERMS};
+use crate::targets::Returns;
 
 const IN: usize = OBS_DIM + ACTION_DIM;
 
 /// The slots the dynamics model predicts; the planner grounds the rest.
-pub const PHYSICAL: [(&str, Range<usize>); 4] = [
+pub const PHYSICAL: [(&str, Range<usize>); 5] = [
     ("projected_gravity", slot::PROJECTED_GRAVITY),
     ("base_ang_vel", slot::BASE_ANG_VEL),
+    ("base_lin_vel", slot::BASE_LIN_VEL),
     ("joint_pos", slot::JOINT_POS),
     ("joint_vel", slot::JOINT_VEL),
 ];
@@ -90,6 +92,17 @@ impl Corpus {
             self.episodes.push(e);
         }
         self
+    }
+
+    /// Normalises every frame again with the existing statistics (after the estimates in the
+    /// frames changed).
+    pub fn renormalise(&mut self) {
+        let (mean, std) = (self.mean, self.std);
+        for (n, e) in self.norm.iter_mut().zip(&self.episodes) {
+            for (nf, f) in n.iter_mut().zip(&e.frames) {
+                *nf = std::array::from_fn(|j| (f[j] - mean[j]) / std[j]);
+            }
+        }
     }
 
     /// (episode, tick) samples of the given episodes: ticks `0..len − tail(e)`.
@@ -369,62 +382,172 @@ pub fn train_dynamics(
 
 #[derive(Debug, Clone, Serialize)]
 pub struct TermMetrics {
-    /// Held-out R² per term (velocity, energy, angular velocity, action continuity).
+    /// Held-out R² per output (reward and value: velocity, energy, angular velocity, action
+    /// continuity; estimator: vx, vy, vz).
     pub r2: Vec<f64>,
+    /// Held-out RMS error per output, in the target's units.
+    pub rmse: Vec<f64>,
     pub curve: Curve,
 }
 
-/// A regression from `input(e, t)` (flat `cols`) to `target(e, t)` (TERMS), targets
+/// A regression from `input(e, t)` (flat `cols`) to `target(e, t)` (K outputs), targets
 /// standardised for training and folded back at export.
 #[allow(clippy::too_many_arguments)]
-fn regress(
+fn regress<const K: usize>(
     label: &str,
-    c: &Corpus,
     samples: (Samples, Samples),
     cols: usize,
     input: &dyn Fn(usize, usize, &mut Vec<f32>),
-    target: &dyn Fn(usize, usize) -> [f32; TERMS],
+    target: &dyn Fn(usize, usize) -> [f32; K],
     hidden: &[usize],
     opts: &FitOptions,
     ckpt: Option<&Path>,
 ) -> Result<(Network, TermMetrics)> {
+    let (tr, _) = samples;
+    let stats = crate::targets::moments(tr.iter().map(|&(e, t)| target(e, t)), 1e-9);
+    let net = new_net(&hidden_sizes(cols, hidden, K))?;
+    regress_on(label, &net, stats, samples, cols, input, target, opts, ckpt)
+}
+
+/// [`regress`] on an existing net (trained on from where it is), with the target statistics
+/// it was first trained with.
+#[allow(clippy::too_many_arguments)]
+fn regress_on<const K: usize>(
+    label: &str,
+    net: &(candle_nn::VarMap, crate::mlp::Mlp),
+    (tmean, tstd): ([f32; K], [f32; K]),
+    samples: (Samples, Samples),
+    cols: usize,
+    input: &dyn Fn(usize, usize, &mut Vec<f32>),
+    target: &dyn Fn(usize, usize) -> [f32; K],
+    opts: &FitOptions,
+    ckpt: Option<&Path>,
+) -> Result<(Network, TermMetrics)> {
     let (tr, va) = samples;
-    let (tmean, tstd) = crate::targets::moments(tr.iter().map(|&(e, t)| target(e, t)), 1e-9);
-    let (vars, net) = new_net(&hidden_sizes(cols, hidden, TERMS))?;
+    let (vars, net) = (&net.0, &net.1);
     let batch = |s: &[(usize, usize)], idx: &[usize]| -> candle_core::Result<(Tensor, Tensor)> {
         let mut x = Vec::with_capacity(idx.len() * cols);
-        let mut y = Vec::with_capacity(idx.len() * TERMS);
+        let mut y = Vec::with_capacity(idx.len() * K);
         for &i in idx {
             let (e, t) = s[i];
             input(e, t, &mut x);
             let v = target(e, t);
-            y.extend((0..TERMS).map(|k| (v[k] - tmean[k]) / tstd[k]));
+            y.extend((0..K).map(|k| (v[k] - tmean[k]) / tstd[k]));
         }
-        Ok((tensor(x, idx.len(), cols)?, tensor(y, idx.len(), TERMS)?))
+        Ok((tensor(x, idx.len(), cols)?, tensor(y, idx.len(), K)?))
     };
-    let curve = fit(label, &vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
+    let curve = fit(label, vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
         let (x, y) = batch(if val { va } else { tr }, idx)?;
         (net.forward(&x)? - y)?.sqr()?.mean_all()
     })?;
-    let mut xs = Vec::new();
+    let mut p = Vec::new();
     let mut ys = Vec::new();
-    for &(e, t) in va {
-        input(e, t, &mut xs);
-        ys.extend(target(e, t));
+    for chunk in va.chunks(4096) {
+        let mut xs = Vec::new();
+        for &(e, t) in chunk {
+            input(e, t, &mut xs);
+            ys.extend(target(e, t));
+        }
+        p.extend(
+            predict(net, &xs, cols)?
+                .chunks(K)
+                .flat_map(|r| (0..K).map(|k| r[k] * tstd[k] + tmean[k]).collect::<Vec<_>>()),
+        );
     }
-    let p: Vec<f32> = predict(&net, &xs, cols)?
-        .chunks(TERMS)
-        .flat_map(|r| (0..TERMS).map(|k| r[k] * tstd[k] + tmean[k]).collect::<Vec<_>>())
-        .collect();
-    let _ = c;
     let netw = net.export(label, &tstd, &tmean)?;
     Ok((
         netw,
         TermMetrics {
-            r2: r2(&p, &ys, TERMS),
+            r2: r2(&p, &ys, K),
+            rmse: rmse(&p, &ys, K),
             curve,
         },
     ))
+}
+
+/// RMS of `pred − truth`, per column.
+pub fn rmse(pred: &[f32], truth: &[f32], cols: usize) -> Vec<f64> {
+    let rows = (truth.len() / cols).max(1) as f64;
+    (0..cols)
+        .map(|c| {
+            let ss: f64 = pred
+                .iter()
+                .zip(truth)
+                .skip(c)
+                .step_by(cols)
+                .map(|(&p, &t)| (p as f64 - t as f64).powi(2))
+                .sum();
+            (ss / rows).sqrt()
+        })
+        .collect()
+}
+
+/// The estimator's trainable state, kept across DAgger rounds (each round trains on from it),
+/// with the velocity statistics of its first fit.
+pub struct EstimatorNet {
+    net: (candle_nn::VarMap, crate::mlp::Mlp),
+    stats: Option<([f32; 3], [f32; 3])>,
+}
+
+impl EstimatorNet {
+    pub fn new(hidden: &[usize]) -> Result<EstimatorNet> {
+        Ok(EstimatorNet {
+            net: new_net(&hidden_sizes(HISTORY * OBS_DIM, hidden, 3))?,
+            stats: None,
+        })
+    }
+}
+
+/// The estimator: the 30-frame history with every `base_lin_vel` slot masked (the planner
+/// crate zeroes those weights, so it never reads its own estimates) → the body-frame linear
+/// velocity (truth) at the history's last tick. Trains (or trains on) on every episode.
+pub fn train_estimator(
+    c: &Corpus,
+    est: &mut EstimatorNet,
+    opts: &FitOptions,
+    ckpt: Option<&Path>,
+) -> Result<(Network, TermMetrics)> {
+    let tr = c.samples(&c.train, |_| 0);
+    let va = c.samples(&c.val, |_| 0);
+    let w = HISTORY * OBS_DIM;
+    let input = |e: usize, t: usize, x: &mut Vec<f32>| {
+        let at = x.len();
+        x.resize(at + w, 0.0);
+        let h = &mut x[at..];
+        history_into(&c.norm[e], t, h);
+        for k in 0..HISTORY {
+            h[k * OBS_DIM + slot::BASE_LIN_VEL.start..k * OBS_DIM + slot::BASE_LIN_VEL.end].fill(0.0);
+        }
+    };
+    let target = |e: usize, t: usize| c.episodes[e].vel_body[t];
+    let stats = *est
+        .stats
+        .get_or_insert_with(|| crate::targets::moments(tr.iter().map(|&(e, t)| target(e, t)), 1e-9));
+    regress_on(
+        "estimator",
+        &est.net,
+        stats,
+        (&tr, &va),
+        w,
+        &input,
+        &target,
+        opts,
+        ckpt,
+    )
+}
+
+/// The estimates already in the frames against the truth, on the held-out episodes: R² and
+/// RMS error (m/s) of vx, vy, vz.
+pub fn estimate_error(c: &Corpus) -> (Vec<f64>, Vec<f64>) {
+    let (mut p, mut y) = (Vec::new(), Vec::new());
+    for &e in &c.val {
+        let ep = &c.episodes[e];
+        for t in 0..ep.len() {
+            p.extend_from_slice(&ep.frames[t][slot::BASE_LIN_VEL]);
+            y.extend_from_slice(&ep.vel_body[t]);
+        }
+    }
+    (r2(&p, &y, 3), rmse(&p, &y, 3))
 }
 
 pub fn train_reward(
@@ -441,7 +564,7 @@ pub fn train_reward(
         x.extend_from_slice(&c.episodes[e].executed[t]);
     };
     let target = |e: usize, t: usize| ret.rewards[e][t];
-    regress("reward", c, (&tr, &va), IN, &input, &target, hidden, opts, ckpt)
+    regress("reward", (&tr, &va), IN, &input, &target, hidden, opts, ckpt)
 }
 
 pub fn train_value(
@@ -459,15 +582,5 @@ pub fn train_value(
     let (tr, va) = (pick(&c.train), pick(&c.val));
     let input = |e: usize, t: usize, x: &mut Vec<f32>| x.extend_from_slice(&c.norm[e][t]);
     let target = |e: usize, t: usize| ret.returns[e][t];
-    regress(
-        "value",
-        c,
-        (&tr, &va),
-        OBS_DIM,
-        &input,
-        &target,
-        hidden,
-        opts,
-        ckpt,
-    )
+    regress("value", (&tr, &va), OBS_DIM, &input, &target, hidden, opts, ckpt)
 }

@@ -1,5 +1,6 @@
 //! A frame built by the training tool from a recorded tick equals the frame the daemon builds
-//! from the same LowState through its own path (`gaitd::learned::Learned::observe`).
+//! from the same LowState through its own path (`gaitd::learned::Learned::observe`), the
+//! estimator's slot included: the episode is replayed tick by tick through the daemon.
 
 use gaitd::config::{Config, Mode};
 use gaitd::learned::Learned;
@@ -28,23 +29,25 @@ fn a_recorded_tick_gives_the_daemons_frame() {
     assert!(e.len() > 300, "{} ticks", e.len());
 
     let dreamer = gaitd_weights::random(1, &[16]).unwrap();
-    let mut checked = 0;
-    for t in [2, 150, 300, e.len() - 1] {
-        let raw = &e.raw[t];
-        let cfg = Config {
-            mode: Mode::Policy,
-            ..Config::default()
-        };
-        let mut cfg = cfg;
-        cfg.gait.duty = raw.gait[4];
-        let mut l = Learned::new(&cfg, &dreamer).unwrap();
-        // The daemon's memory of the two commands it sent before this tick.
-        let mut cmd = LowCmd::empty(1);
-        l.command(&e.executed[t - 2], &mut cmd);
-        l.sent(&cmd);
-        l.command(&e.executed[t - 1], &mut cmd);
-        l.sent(&cmd);
-        let dt = 1.0 / cfg.rate_hz as f32;
+    // The training tool completes recorded frames with the estimator as the daemon does live.
+    let est = gaitd_planner::Estimator::new(
+        &dreamer.estimator,
+        &dreamer.manifest.normalisation,
+        gaitd_mlp::Kernel::best(),
+    )
+    .unwrap();
+    let mut recorded = e.frames.clone();
+    gaitd_train::frames::fill_estimates(&est, &mut recorded);
+    let mut cfg = Config {
+        mode: Mode::Policy,
+        ..Config::default()
+    };
+    cfg.gait.duty = e.raw[0].gait[4];
+    let mut l = Learned::new(&cfg, &dreamer).unwrap();
+    let dt = 1.0 / cfg.rate_hz as f32;
+    let mut cmd = LowCmd::empty(1);
+    let mut estimates = 0;
+    for (t, (raw, want)) in e.raw.iter().zip(&recorded).enumerate() {
         l.set_clock(raw.clock - raw.gait[3] * dt);
         let mut state = LowState::empty(1);
         state.q = raw.q;
@@ -60,27 +63,35 @@ fn a_recorded_tick_gives_the_daemons_frame() {
         op.gait_freq_hz = raw.gait[3];
         l.observe(&state, &op);
         let daemon = l.frame();
-        let recorded = &e.frames[t];
         for j in 0..OBS_DIM {
             // The action slots go through q_des and back in the daemon (it records what it
-            // sent): equal up to that round trip. The clock through one f·dt step.
+            // sent): equal up to that round trip; the clock through one f·dt step; the
+            // estimate through the history of both.
             let tol = if slot::ACTION.contains(&j) || slot::LAST_ACTION.contains(&j) {
                 1e-5
-            } else if slot::CLOCK_SIN.contains(&j) || slot::CLOCK_COS.contains(&j) {
+            } else if slot::CLOCK_SIN.contains(&j)
+                || slot::CLOCK_COS.contains(&j)
+                || slot::BASE_LIN_VEL.contains(&j)
+            {
                 1e-4
             } else {
                 0.0
             };
             assert!(
-                (daemon[j] - recorded[j]).abs() <= tol,
+                (daemon[j] - want[j]).abs() <= tol,
                 "tick {t} slot {j}: daemon {} recorded {}",
                 daemon[j],
-                recorded[j]
+                want[j]
             );
         }
-        checked += 1;
+        if daemon[slot::BASE_LIN_VEL].iter().any(|&v| v != 0.0) {
+            estimates += 1;
+        }
+        // The daemon's memory of what it sent: the recorded executed action.
+        l.command(&e.executed[t], &mut cmd);
+        l.sent(&cmd);
     }
-    assert_eq!(checked, 4);
+    assert_eq!(estimates, e.len(), "every frame carries an estimate");
     // The recorded actions are what was executed, not only the expert's labels (noise on).
     assert!(e.executed.iter().zip(&e.label).any(|(a, b)| a != b));
 }
