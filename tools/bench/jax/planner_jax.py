@@ -36,15 +36,17 @@ import jax.numpy as jnp  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
 # Sizes and observation layout (gaitd-weights::obs)
-OBS, ACT, GAIT, HISTORY, TERMS = 70, 12, 3, 30, 4
-FORMAT_VERSION = 2
+OBS, ACT, GAIT, HISTORY, TERMS = 73, 12, 3, 30, 4
+FORMAT_VERSION = 3
 D = ACT + GAIT
 DT = 1.0 / 330.0
-GRAVITY, ANG_VEL = slice(0, 3), slice(3, 6)
-COMMAND, GAIT_SL, FREQ, DUTY = slice(6, 9), slice(9, 12), 12, 13
-CLOCK_SIN, CLOCK_COS = slice(14, 18), slice(18, 22)
-JOINTS = slice(22, 46)  # joint_pos 22..34, joint_vel 34..46: predicted, never grounded
-ACTION, LAST_ACTION = slice(46, 58), slice(58, 70)
+# base_lin_vel (6..9) is the estimator's, filled in before the plan (the estimator runs once
+# per tick outside it, so it is not part of the timed plan here or in Rust): predicted.
+GRAVITY, ANG_VEL, LIN_VEL = slice(0, 3), slice(3, 6), slice(6, 9)
+COMMAND, GAIT_SL, FREQ, DUTY = slice(9, 12), slice(12, 15), 15, 16
+CLOCK_SIN, CLOCK_COS = slice(17, 21), slice(21, 25)
+JOINTS = slice(25, 49)  # joint_pos 25..37, joint_vel 37..49: predicted, never grounded
+ACTION, LAST_ACTION = slice(49, 61), slice(61, 73)
 
 NETWORKS = {
     "policy": [HISTORY * OBS, 256, 128, ACT],
@@ -166,8 +168,8 @@ def make_plan(cfg, activations, loop="fori"):
 
     def plan(params, inputs, key):
         mean, std, clip = params["obs_mean"], params["obs_std"], params["action_clip"]
-        o = inputs["obs"]  # raw current observation [70]
-        hist = inputs["history"]  # normalised, oldest first [30, 70]
+        o = inputs["obs"]  # raw current observation [73]
+        hist = inputs["history"]  # normalised, oldest first [30, 73]
         c_t = inputs["clock"]
         g_prev = inputs["g_prev"]  # [3]
         mu0 = inputs["prev_mean"]  # previous mean, already shifted [H, 15]
@@ -175,7 +177,7 @@ def make_plan(cfg, activations, loop="fori"):
         freq = o[FREQ]
 
         def ground(pred, k, g, a_last, a_last2):
-            """Writes the known slots into the predicted raw observations pred [B, 70]:
+            """Writes the known slots into the predicted raw observations pred [B, 73]:
             command/freq/duty from o, gait g, the gait clock advanced k steps, the actions."""
             b = pred.shape[0]
             phi = c_t + freq * DT * k
