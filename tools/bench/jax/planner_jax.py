@@ -187,7 +187,7 @@ def make_plan(cfg, activations, loop="fori"):
             bc = lambda v: jnp.broadcast_to(v, (b, v.shape[-1]))  # noqa: E731
             return jnp.concatenate(
                 [
-                    pred[:, 0:6],
+                    pred[:, 0:9],  # gravity, body rates, the estimate: predicted
                     bc(o[COMMAND]),
                     g,
                     bc(o[FREQ : DUTY + 1]),
