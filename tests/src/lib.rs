@@ -88,39 +88,40 @@ pub fn scenario(name: &str) -> String {
         .to_string()
 }
 
+/// The simulator and the daemon in lockstep, the simulator on `scenario_file` with `sim_args`,
+/// the daemon with `daemon_args` (and never `$GAITD_WEIGHTS`, so a test names its weights or
+/// gets the default) for `ticks` ticks; both outputs once the simulator is stopped too.
+pub fn lockstep_pair(
+    test: &str,
+    scenario_file: &str,
+    sim_args: &[&str],
+    daemon_args: &[&str],
+    ticks: u64,
+) -> (Output, Output) {
+    let prefix = unique_prefix(test);
+    let scenario_path = scenario(scenario_file);
+    let mut sargs = vec!["--lockstep", "--prefix", &prefix, "--scenario", &scenario_path];
+    sargs.extend_from_slice(sim_args);
+    let sim = Proc::spawn("gaitd-sim", &sargs);
+    let ticks = ticks.to_string();
+    let mut args = vec!["--lockstep", "--prefix", &prefix, "--max-ticks", &ticks];
+    args.extend_from_slice(daemon_args);
+    let daemon =
+        Proc::spawn_env_without("gaitd", &args, &[], &["GAITD_WEIGHTS"]).wait(Duration::from_secs(300));
+    sim.signal(libc::SIGTERM);
+    let s = sim.wait(Duration::from_secs(20));
+    (daemon, s)
+}
+
 /// The daemon in `policy` mode with `weights` (None: no `--weights` and no `$GAITD_WEIGHTS`,
 /// so its default) beside the lockstep simulator on `walk_push.toml`, for `ticks` ticks;
 /// returns the daemon's output once the simulator is stopped too.
 pub fn policy_walk(test: &str, weights: Option<&str>, ticks: u64) -> Output {
-    let prefix = unique_prefix(test);
-    let sim = Proc::spawn(
-        "gaitd-sim",
-        &[
-            "--lockstep",
-            "--prefix",
-            &prefix,
-            "--scenario",
-            &scenario("walk_push.toml"),
-        ],
-    );
-    let ticks = ticks.to_string();
-    let mut args = vec![
-        "--lockstep",
-        "--prefix",
-        &prefix,
-        "--mode",
-        "policy",
-        "--max-ticks",
-        &ticks,
-    ];
+    let mut args = vec!["--mode", "policy"];
     if let Some(w) = weights {
         args.extend(["--weights", w]);
     }
-    let daemon =
-        Proc::spawn_env_without("gaitd", &args, &[], &["GAITD_WEIGHTS"]).wait(Duration::from_secs(120));
-    sim.signal(libc::SIGTERM);
-    let _ = sim.wait(Duration::from_secs(20));
-    daemon
+    lockstep_pair(test, "walk_push.toml", &[], &args, ticks).0
 }
 
 /// A child process that is killed and reaped when dropped, so a failing test leaves nothing

@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use gaitd_e2e::{scenario, unique_prefix, Output, Proc, Scratch};
+use gaitd_e2e::{lockstep_pair, scenario, unique_prefix, Output, Proc, Scratch};
 
 fn random_weights(dir: &Path) {
     gaitd_weights::write_random(dir, 1, &gaitd_weights::PAPER_HIDDEN).unwrap();
@@ -17,7 +17,8 @@ fn weights_in(dir: &Scratch) -> String {
     w.display().to_string()
 }
 
-/// Runs the simulator and the daemon in lockstep; the daemon stops after `ticks`.
+/// Runs the simulator (for `sim_s` seconds) and the daemon in lockstep; the daemon stops
+/// after `ticks`.
 fn lockstep(
     test: &str,
     scenario_file: &str,
@@ -25,27 +26,7 @@ fn lockstep(
     daemon_args: &[&str],
     ticks: u64,
 ) -> (Output, Output) {
-    let prefix = unique_prefix(test);
-    let sim = Proc::spawn(
-        "gaitd-sim",
-        &[
-            "--lockstep",
-            "--prefix",
-            &prefix,
-            "--scenario",
-            &scenario(scenario_file),
-            "--duration",
-            sim_s,
-        ],
-    );
-    let ticks = ticks.to_string();
-    let mut args = vec!["--lockstep", "--prefix", &prefix, "--max-ticks", &ticks];
-    args.extend_from_slice(daemon_args);
-    let daemon = Proc::spawn("gaitd", &args);
-    let d = daemon.wait(Duration::from_secs(300));
-    sim.signal(libc::SIGTERM);
-    let s = sim.wait(Duration::from_secs(20));
-    (d, s)
+    lockstep_pair(test, scenario_file, &["--duration", sim_s], daemon_args, ticks)
 }
 
 #[test]

@@ -11,6 +11,7 @@ use gaitd_weights::obs::{slot, HISTORY as L, LIN_VEL_DIM, OBS_DIM as O};
 use gaitd_weights::{Network, Normalisation};
 
 use crate::model::{pack_layers, PlannerError};
+use crate::normalise::Normaliser;
 
 /// Largest speed an estimate may claim (m/s); beyond it is a broken input, not a robot.
 pub const MAX_ESTIMATE: f32 = 5.0;
@@ -19,8 +20,7 @@ pub const MAX_ESTIMATE: f32 = 5.0;
 #[derive(Clone)]
 pub struct Estimator {
     net: std::sync::Arc<Mlp>,
-    mean: [f32; O],
-    inv_std: [f32; O],
+    norm: Normaliser,
 }
 
 /// One robot's estimator history, allocated at start-up.
@@ -41,13 +41,7 @@ impl Estimator {
                 L * O
             )));
         }
-        if norm.obs_mean.len() != O || norm.obs_std.len() != O {
-            return Err(PlannerError::Weights(format!(
-                "normalisation has {} means and {} deviations, the observation has {O}",
-                norm.obs_mean.len(),
-                norm.obs_std.len()
-            )));
-        }
+        let norm = Normaliser::new(norm)?;
         let mut layers = net.layers.clone();
         let first = &mut layers[0];
         for o in 0..first.outputs {
@@ -58,8 +52,7 @@ impl Estimator {
         }
         Ok(Estimator {
             net: std::sync::Arc::new(pack_layers("estimator", &layers, kernel)?),
-            mean: std::array::from_fn(|j| norm.obs_mean[j]),
-            inv_std: std::array::from_fn(|j| 1.0 / norm.obs_std[j]),
+            norm,
         })
     }
 
@@ -80,9 +73,11 @@ impl Estimator {
             st.hist.copy_within(O.., 0);
         }
         let newest = &mut st.hist[(L - 1) * O..];
-        for j in 0..O {
-            let v = (frame[j] - self.mean[j]) * self.inv_std[j];
-            newest[j] = if v.is_finite() { v } else { 0.0 };
+        self.norm.apply(frame, newest);
+        for v in newest.iter_mut() {
+            if !v.is_finite() {
+                *v = 0.0;
+            }
         }
         if !st.has_history {
             for t in 0..L - 1 {

@@ -7,6 +7,7 @@ pub mod calibrate;
 pub mod config;
 pub mod estimator;
 mod model;
+mod normalise;
 
 pub use calibrate::{Calibration, CalibrationSpec};
 pub use config::{

@@ -14,6 +14,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 
 use crate::config::{Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, MAX_HORIZON};
 use crate::estimator::{Estimator, EstimatorState};
+use crate::normalise::Normaliser;
 
 /// Values sampled per step: the joint action and the gait vector.
 pub const D: usize = A + G;
@@ -133,8 +134,7 @@ pub struct Model {
     hidden1: usize,
     /// Rows of a rollout chunk between two deadline checks.
     chunk_rows: usize,
-    mean: [f32; O],
-    inv_std: [f32; O],
+    norm: Normaliser,
     action_clip: f32,
     dt: f32,
     /// γ^k for k = 0..=H.
@@ -400,20 +400,7 @@ impl Model {
                 dreamer.value.outputs()
             )));
         }
-        let (mean_v, std_v) = (&m.normalisation.obs_mean, &m.normalisation.obs_std);
-        if mean_v.len() != O || std_v.len() != O {
-            return Err(PlannerError::Weights(format!(
-                "normalisation has {} means and {} deviations, the observation has {O}",
-                mean_v.len(),
-                std_v.len()
-            )));
-        }
-        let mut mean = [0.0; O];
-        let mut inv_std = [0.0; O];
-        for j in 0..O {
-            mean[j] = mean_v[j];
-            inv_std[j] = 1.0 / std_v[j];
-        }
+        let norm = Normaliser::new(&m.normalisation)?;
         let first = &dreamer.policy.layers[0];
         let hid = first.outputs;
         if first.inputs != L * O || dreamer.policy.layers.len() < 2 {
@@ -464,8 +451,7 @@ impl Model {
             policy_act1: activation(first.activation),
             hidden1: hid,
             chunk_rows: chunk_rows(cfg.chunk_rows, kernel),
-            mean,
-            inv_std,
+            norm,
             action_clip: m.control.action_clip,
             dt: m.control.dt_s as f32,
             discount,
@@ -629,9 +615,7 @@ impl Model {
 
     /// `n(o)` for the rollouts: non-finite predictions stay non-finite, so their returns are.
     fn normalised(&self, o: &[f32], out: &mut [f32]) {
-        for j in 0..O {
-            out[j] = (o[j] - self.mean[j]) * self.inv_std[j];
-        }
+        self.norm.apply(o, out);
     }
 
     /// The cloned policy's action for the current history (the `policy` mode's controller).
