@@ -25,9 +25,7 @@ pub fn write(dir: &Path, m: &Metrics) -> Result<()> {
 }
 
 fn atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes).with_context(|| format!("{}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("{}", path.display()))
+    gaitd_expert::write_atomic(path, bytes).map_err(anyhow::Error::msg)
 }
 
 pub fn markdown(m: &Metrics) -> String {
