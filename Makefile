@@ -83,7 +83,9 @@ readiness: setup
 # Trains the dreamer from scratch (collect, behaviour cloning, DAgger, dynamics, reward, value,
 # export, report) into a new directory, TRAIN_OUT (default target/train/run-<unix time>); it
 # never touches the committed weights/trained. See tools/train/README.md.
-TRAIN_OUT ?= target/train/run-$(shell date +%s)
+TRAIN_STAMP := $(shell date +%s)
+TRAIN_OUT ?= target/train/run-$(TRAIN_STAMP)
 train: setup
 	$(CARGO) build --release -p gaitd-train -p gaitd -p gaitd-sim
 	target/release/gaitd-train run --preset full --out $(TRAIN_OUT)
+	target/release/gaitd-train evaluate --run $(TRAIN_OUT)

@@ -42,6 +42,44 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     assert_eq!(again.status.and_then(|s| s.code()), Some(1), "{}", again.stderr);
     assert!(again.stderr.contains("exists"), "{}", again.stderr);
 
+    // The held-out set replayed through the daemon's policy path gives the error the
+    // training measured with candle on the same ticks.
+    let eval = Proc::spawn("gaitd-train", &["evaluate", "--run", &out_s]).wait(Duration::from_secs(120));
+    eval.assert_success();
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report/held_out_by_source.json")).unwrap())
+            .unwrap();
+    let rows = rows.as_array().unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r["source"].as_str().unwrap()).collect();
+    assert_eq!(names, ["expert", "dagger-1", "all"], "{}", eval.stdout);
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report/metrics.json")).unwrap()).unwrap();
+    let trained = metrics["rounds"].as_array().unwrap().last().unwrap()["policy"]["relative_action_error"]
+        .as_f64()
+        .unwrap();
+    let replayed = rows[2]["relative_action_error"].as_f64().unwrap();
+    assert!(
+        trained.is_finite() && (replayed - trained).abs() <= 0.02 * trained.max(1e-3),
+        "replayed {replayed} against trained {trained}\n{}",
+        eval.stdout
+    );
+    let missing = Proc::spawn(
+        "gaitd-train",
+        &["evaluate", "--run", &dir.path("nothing").display().to_string()],
+    )
+    .wait(Duration::from_secs(60));
+    assert_eq!(
+        missing.status.and_then(|s| s.code()),
+        Some(1),
+        "{}",
+        missing.stderr
+    );
+    assert!(
+        missing.stderr.contains("not a finished training run"),
+        "{}",
+        missing.stderr
+    );
+
     // The daemon loads the export and drives the simulator with it.
     let w = out.join("weights").display().to_string();
     let daemon = policy_walk("trainsmoke", Some(&w), 1700);

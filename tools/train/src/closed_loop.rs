@@ -398,10 +398,13 @@ pub fn markdown(cells: &[Cell], expert: &[ExpertCell], weights: &Path, cpu: &str
             .map(|c| c.result.vx_err)
             .collect();
         errs.sort_by(|a, b| a.total_cmp(b));
-        let p50 = errs.get(errs.len() / 2).copied().unwrap_or(f64::NAN);
+        let p50 = match errs.get(errs.len() / 2) {
+            Some(e) => format!("; forward-speed error of those that stayed up p50 {e:.3} m/s"),
+            None => String::new(),
+        };
         let _ = writeln!(
             s,
-            "\nRandom gait vectors (θ uniform in [0,1)³, f in [2, 4] Hz, speed in [0, 2] m/s): **{up}/{} stayed up ({:.0} %)**; forward-speed error of those that stayed up p50 {p50:.3} m/s.",
+            "\nRandom gait vectors (θ uniform in [0,1)³, f in [2, 4] Hz, speed in [0, 2] m/s): **{up}/{} stayed up ({:.0} %)**{p50}.",
             random.len(),
             100.0 * up as f64 / random.len() as f64
         );

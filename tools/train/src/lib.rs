@@ -5,6 +5,7 @@
 pub mod closed_loop;
 pub mod dagger;
 pub mod dataset;
+pub mod evaluate;
 pub mod export;
 pub mod frames;
 pub mod mlp;

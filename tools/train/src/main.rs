@@ -31,6 +31,10 @@ enum Cmd {
         out: Option<PathBuf>,
         #[arg(long)]
         seed: Option<u64>,
+        /// Gaussian noise (action units) on the executed action of the expert-driven episodes,
+        /// in place of the preset's (0: none; the expert corrects what the noise does).
+        #[arg(long)]
+        expert_noise: Option<f64>,
         /// Expert configuration (TOML, as gaitd-expert --config).
         #[arg(long)]
         expert_config: Option<PathBuf>,
@@ -60,6 +64,40 @@ enum Cmd {
         #[arg(long, default_value = "tools/expert/results/expert_eval.csv")]
         expert_csv: PathBuf,
     },
+    /// A finished run's held-out episodes, per data source (expert, each DAgger round), replayed
+    /// through the planner crate's policy path: action error / variance and the estimator's
+    /// forward-velocity bias by commanded speed. Writes report/held_out_by_source.{md,json}.
+    Evaluate {
+        /// The run's directory (data/, report/metrics.json).
+        #[arg(long)]
+        run: PathBuf,
+        /// Default: the run's own weights/.
+        #[arg(long)]
+        weights: Option<PathBuf>,
+    },
+}
+
+fn evaluate(run: &Path, weights: Option<PathBuf>) -> anyhow::Result<()> {
+    if !run.join("report/metrics.json").is_file() {
+        anyhow::bail!(
+            "{}: not a finished training run (no report/metrics.json)",
+            run.display()
+        );
+    }
+    let weights = weights.unwrap_or_else(|| run.join("weights"));
+    let d =
+        gaitd_weights::load(&weights).map_err(|e| anyhow::anyhow!("weights {}: {e}", weights.display()))?;
+    let rows = gaitd_train::evaluate::by_source(run, &d)?;
+    let md = gaitd_train::evaluate::markdown(&rows, &weights, run);
+    let report = run.join("report");
+    gaitd_expert::write_atomic(
+        &report.join("held_out_by_source.json"),
+        serde_json::to_string_pretty(&rows)?.as_bytes(),
+    )
+    .and_then(|_| gaitd_expert::write_atomic(&report.join("held_out_by_source.md"), md.as_bytes()))
+    .map_err(anyhow::Error::msg)?;
+    print!("{md}");
+    Ok(())
 }
 
 fn closed_loop(
@@ -94,6 +132,13 @@ fn closed_loop(
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Evaluate { run, weights } => match evaluate(&run, weights) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("gaitd-train: {e:#}");
+                ExitCode::from(1)
+            }
+        },
         Cmd::ClosedLoop {
             weights,
             out,
@@ -123,6 +168,7 @@ fn main() -> ExitCode {
             preset,
             out,
             seed,
+            expert_noise,
             expert_config,
         } => {
             let mut p = match Preset::by_name(&preset) {
@@ -134,6 +180,13 @@ fn main() -> ExitCode {
             };
             if let Some(s) = seed {
                 p.seed = s;
+            }
+            if let Some(n) = expert_noise {
+                if !(n.is_finite() && (0.0..=1.0).contains(&n)) {
+                    eprintln!("gaitd-train: --expert-noise must be in [0, 1] (action units), got {n}");
+                    return ExitCode::from(2);
+                }
+                p.expert_noise = n;
             }
             let expert = match expert_config {
                 None => ExpertConfig::default(),

@@ -39,6 +39,8 @@ pub struct Preset {
     pub dagger_episode_s: f64,
     pub policy_epochs: usize,
     pub dagger_epochs: usize,
+    /// The estimator's epochs in a DAgger round (it trains on from the last round).
+    pub dagger_estimator_epochs: usize,
     pub model_epochs: usize,
     pub batch: usize,
     /// Samples per epoch (0: all).
@@ -71,6 +73,7 @@ impl Preset {
             dagger_episode_s: 10.0,
             policy_epochs: 10,
             dagger_epochs: 4,
+            dagger_estimator_epochs: 4,
             model_epochs: 8,
             batch: 512,
             samples_per_epoch: 150_000,
@@ -93,6 +96,7 @@ impl Preset {
                 dagger_episodes: 12,
                 policy_epochs: 6,
                 dagger_epochs: 3,
+                dagger_estimator_epochs: 3,
                 model_epochs: 4,
                 check_random: 4,
                 ..full
@@ -108,6 +112,7 @@ impl Preset {
                 dagger_episode_s: 1.0,
                 policy_epochs: 1,
                 dagger_epochs: 1,
+                dagger_estimator_epochs: 1,
                 model_epochs: 1,
                 batch: 64,
                 patience: 1,
@@ -363,7 +368,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         // The estimator trains on the clone's states too (it reads frames without its own
         // slot), then every frame gets its new estimate, so the policy trains on what it
         // will be given.
-        let opts = fit_opts(p, p.dagger_epochs, 5e-4, p.seed + 50 + r as u64);
+        let opts = fit_opts(p, p.dagger_estimator_epochs, 5e-4, p.seed + 50 + r as u64);
         let (net, _) = roles::train_estimator(&corpus, &mut estimator_state, &opts, Some(&ck("estimator")))?;
         estimator_net = net;
         estimator = Estimator::new(&estimator_net, &normalisation(&corpus), Kernel::best())?;
