@@ -119,8 +119,7 @@ pub fn by_source(run: &Path, weights: &Dreamer) -> Result<Vec<SourceError>> {
             break;
         }
         let episodes = dataset::load(&dir, r, &q_nominal, space.clip as f32)?;
-        // The split the run made: the expert's with the seed, round r's with seed + r.
-        let (_, val) = crate::targets::split(episodes.len(), holdout, seed + r as u64);
+        let (_, val) = crate::targets::split(episodes.len(), holdout, crate::targets::split_seed(seed, r));
         let s = val
             .par_iter()
             .map(|&i| replay(&model, &episodes[i]))

@@ -264,7 +264,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     clock.lap("collect expert data");
 
     // 2. The estimator on the expert's data, then every frame completed with its estimate.
-    let (train, val) = targets::split(episodes.len(), p.holdout, p.seed);
+    let (train, val) = targets::split(episodes.len(), p.holdout, targets::split_seed(p.seed, 0));
     let corpus = Corpus::new(std::mem::take(&mut episodes), train, val);
     let ck = |n: &str| out.join("checkpoints").join(format!("{n}.safetensors"));
     let mut estimator_state = roles::EstimatorNet::new(&p.hidden)?;
@@ -363,7 +363,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
             .map_err(anyhow::Error::msg)?;
         let new = dataset::load(&dir, r, &q_nominal, clip)?;
         data.push(summary(&format!("dagger-{r}"), &new));
-        corpus = corpus.extend(new, p.holdout, p.seed + r as u64);
+        corpus = corpus.extend(new, p.holdout, targets::split_seed(p.seed, r));
         clock.lap(&format!("dagger {r} rollouts"));
         // The estimator trains on the clone's states too (it reads frames without its own
         // slot), then every frame gets its new estimate, so the policy trains on what it

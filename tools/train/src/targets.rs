@@ -104,6 +104,12 @@ pub fn returns(
 }
 
 /// The held-out episodes: every `k`-th by a seeded shuffle (never individual ticks).
+/// The seed of the hold-out split of data source `source` (0: the expert's, r: DAgger round r),
+/// so the training and `gaitd-train evaluate` hold out the same episodes.
+pub fn split_seed(seed: u64, source: usize) -> u64 {
+    seed + source as u64
+}
+
 pub fn split(n: usize, holdout: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
     use rand_core::{RngCore, SeedableRng};
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
