@@ -275,12 +275,13 @@ mod tests {
     fn fit_learns_a_line_and_keeps_the_best_epoch() {
         let (vars, net) = new_net(&[1, 16, 1]).unwrap();
         let xs: Vec<f32> = (0..256).map(|i| i as f32 / 128.0 - 1.0).collect();
+        // candle initialises from an unseeded RNG: enough epochs that every start gets there.
         let opts = FitOptions {
-            max_epochs: 60,
+            max_epochs: 200,
             batch: 32,
             lr: 1e-2,
-            patience: 60,
-            lr_halving: 30,
+            patience: 200,
+            lr_halving: 100,
             seed: 1,
             samples_per_epoch: 0,
         };
