@@ -90,8 +90,9 @@ fn replay(model: &Model, e: &Episode) -> Sums {
 }
 
 /// The held-out episodes of each source of the run in `run` (its `data/` and the preset's
-/// seed and hold-out share from `report/metrics.json`) through `weights`.
-pub fn by_source(run: &Path, weights: &Dreamer) -> Result<Vec<SourceError>> {
+/// seed and hold-out share from `report/metrics.json`) through the weights in `weights`. The
+/// run is checked before the weights are read, so a wrong directory says so.
+pub fn by_source(run: &Path, weights: &Path) -> Result<Vec<SourceError>> {
     let metrics: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(run.join("report/metrics.json"))
             .with_context(|| format!("{}: not a finished training run", run.display()))?,
@@ -101,9 +102,11 @@ pub fn by_source(run: &Path, weights: &Dreamer) -> Result<Vec<SourceError>> {
     let (Some(seed), Some(holdout)) = (preset["seed"].as_u64(), preset["holdout"].as_f64()) else {
         bail!("report/metrics.json has no preset seed and holdout");
     };
+    let weights: Dreamer =
+        gaitd_weights::load(weights).map_err(|e| anyhow::anyhow!("weights {}: {e}", weights.display()))?;
     let space = gaitd_expert::action_space::ActionSpace::default();
     let q_nominal: [f32; NUM_JOINTS] = space.q_nominal.map(|v| v as f32);
-    let model = Model::new(weights, PlannerConfig::realtime())?;
+    let model = Model::new(&weights, PlannerConfig::realtime())?;
     let mut out = Vec::new();
     let mut all = Sums::default();
     for r in 0.. {

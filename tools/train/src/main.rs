@@ -78,16 +78,8 @@ enum Cmd {
 }
 
 fn evaluate(run: &Path, weights: Option<PathBuf>) -> anyhow::Result<()> {
-    if !run.join("report/metrics.json").is_file() {
-        anyhow::bail!(
-            "{}: not a finished training run (no report/metrics.json)",
-            run.display()
-        );
-    }
     let weights = weights.unwrap_or_else(|| run.join("weights"));
-    let d =
-        gaitd_weights::load(&weights).map_err(|e| anyhow::anyhow!("weights {}: {e}", weights.display()))?;
-    let rows = gaitd_train::evaluate::by_source(run, &d)?;
+    let rows = gaitd_train::evaluate::by_source(run, &weights)?;
     let md = gaitd_train::evaluate::markdown(&rows, &weights, run);
     let report = run.join("report");
     gaitd_expert::write_atomic(
