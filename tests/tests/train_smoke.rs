@@ -80,6 +80,65 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
         missing.stderr
     );
 
+    // A refit fits the stages after DAgger again on the run's data, into a new directory that
+    // is a complete run of its own (evaluate reads it).
+    let refit = dir.path("refit");
+    let refit_s = refit.display().to_string();
+    let r = Proc::spawn(
+        "gaitd-train",
+        &["refit", "--run", &out_s, "--out", &refit_s, "--preset", "smoke"],
+    )
+    .wait(Duration::from_secs(300));
+    r.assert_success();
+    let report = std::fs::read_to_string(refit.join("report/metrics.md")).unwrap();
+    assert!(
+        report.contains("Refit (`gaitd-train refit`) of run `run`")
+            && report.contains("(final fit on all data)"),
+        "{report}"
+    );
+    let refitted: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(refit.join("report/metrics.json")).unwrap()).unwrap();
+    // The run's rounds (with its own final fit) and one more final fit.
+    assert_eq!(
+        refitted["rounds"].as_array().unwrap().len(),
+        metrics["rounds"].as_array().unwrap().len() + 1
+    );
+    assert_eq!(refitted["data"], metrics["data"]);
+    let d = gaitd_weights::load(&refit.join("weights")).unwrap();
+    let run_weights = gaitd_weights::load(&out.join("weights")).unwrap();
+    // Same normalisation and estimator: the refit reads the episodes as the run left them.
+    assert_eq!(d.manifest.normalisation, run_weights.manifest.normalisation);
+    assert_eq!(d.estimator, run_weights.estimator);
+    Proc::spawn("gaitd-train", &["evaluate", "--run", &refit_s])
+        .wait(Duration::from_secs(120))
+        .assert_success();
+    let (wrong, nothing, none) = (
+        dir.path("wrong").display().to_string(),
+        dir.path("nothing").display().to_string(),
+        dir.path("none").display().to_string(),
+    );
+    for (args, why) in [
+        (
+            ["--run", &out_s, "--out", &refit_s, "--preset", "smoke"],
+            "exists",
+        ),
+        (
+            ["--run", &out_s, "--out", &wrong, "--preset", "quick"],
+            "a refit keeps the run's split and shapes",
+        ),
+        (
+            ["--run", &nothing, "--out", &none, "--preset", "smoke"],
+            "not a finished training run",
+        ),
+    ] {
+        let mut a = vec!["refit"];
+        a.extend_from_slice(&args);
+        let bad = Proc::spawn("gaitd-train", &a).wait(Duration::from_secs(60));
+        assert_eq!(bad.status.and_then(|s| s.code()), Some(1), "{}", bad.stderr);
+        assert!(bad.stderr.contains(why), "{why}: {}", bad.stderr);
+    }
+    assert!(!dir.path("wrong").exists() && !dir.path("wrong.partial").exists());
+
     // The daemon loads the export and drives the simulator with it.
     let w = out.join("weights").display().to_string();
     let daemon = policy_walk("trainsmoke", Some(&w), 1700);

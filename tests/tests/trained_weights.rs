@@ -25,6 +25,12 @@ fn the_committed_weights_are_trained_in_the_current_format() {
     assert_eq!(d.estimator.outputs(), 3);
     let r2 = t.metrics.get("estimator_r2_vx").copied();
     assert!(r2.is_some_and(|v| v > 0.5), "estimator R² of vx: {r2:?}");
+    // The reward model meets issue [C]'s targets on held-out episodes (energy ≥ 0.9,
+    // velocity ≥ 0.8), as its training measured them.
+    for (term, min) in [("energy", 0.9), ("velocity", 0.8)] {
+        let r2 = t.metrics.get(&format!("reward_r2_{term}")).copied();
+        assert!(r2.is_some_and(|v| v >= min), "reward R² of {term}: {r2:?}");
+    }
     // Trained, not the random writer's: the normalisation holds the data's statistics.
     assert!(d
         .manifest

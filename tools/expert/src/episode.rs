@@ -208,27 +208,35 @@ impl EpisodeSpec {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct EpisodeResult {
     pub fell: bool,
     /// Simulated time of the fall since start, s.
     pub fell_at_s: Option<f64>,
     /// Mean forward (heading-frame) speed over the window, m/s.
+    #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub mean_vx: f64,
     /// Mean |vx − commanded|, m/s; mean |vy|, m/s; mean |yaw rate − commanded|, rad/s.
+    #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub vx_err: f64,
+    #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub vy_err: f64,
+    #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub yaw_err: f64,
     /// Mean Σ|τ·dq| over the window, W.
+    #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub mean_power_w: f64,
     pub cot: Option<f64>,
     pub mpc_solves: u64,
     pub mpc_failures: u64,
     /// RMS over joints and physics substeps of (action-space PD torque − expert torque), both
     /// clamped at the motor limits, N·m; and the RMS of the expert torque itself.
+    #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub repro_rms_nm: f64,
+    #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub torque_rms_nm: f64,
     /// Fraction of action values at the clip.
+    #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub action_clip_frac: f64,
     pub sim_s: f64,
     /// Control ticks run (commands sent).

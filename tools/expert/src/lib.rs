@@ -9,6 +9,7 @@ pub mod eval;
 pub mod expert;
 pub mod gait;
 pub mod mpc;
+pub mod nan_as_null;
 pub mod report;
 pub mod swing;
 

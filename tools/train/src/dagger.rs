@@ -10,7 +10,7 @@ use gaitd_planner::{Model, PlannerConfig, Workspace};
 use gaitd_weights::obs::{ACTION_DIM, NUM_JOINTS};
 use gaitd_weights::Dreamer;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::frames::{self, RawTick};
 
@@ -99,7 +99,7 @@ pub fn model(dreamer: &Dreamer) -> anyhow::Result<std::sync::Arc<Model>> {
 }
 
 /// One closed-loop cell: who drove, what gait and speed, what happened.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Cell {
     pub gait: String,
     pub theta: [f64; 3],
@@ -109,14 +109,16 @@ pub struct Cell {
     pub expert: EpisodeResult,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Success {
     pub cells: Vec<Cell>,
     /// Cells where the clone stayed up, of those where the expert did.
     pub clone_up: usize,
     pub expert_up: usize,
     /// Mean forward-speed error of the clone and of the expert over the cells both stayed up.
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::f64")]
     pub clone_vx_err: f64,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::f64")]
     pub expert_vx_err: f64,
 }
 

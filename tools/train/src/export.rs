@@ -72,9 +72,13 @@ pub fn manifest(p: &Preset, c: &Corpus, m: &Metrics) -> gaitd_weights::Manifest 
         episodes: Some(m.data.iter().map(|d| d.episodes as u64).sum()),
         ticks: Some(m.data.iter().map(|d| d.ticks as u64).sum()),
         dagger_rounds: Some(p.dagger_rounds as u32),
-        notes: Some(
-            "expert: gait-conditioned convex MPC; value: Monte-Carlo returns per term, falls terminal".into(),
-        ),
+        notes: Some(format!(
+            "expert: gait-conditioned convex MPC; value: Monte-Carlo returns per term, falls terminal{}",
+            m.refit_of
+                .as_ref()
+                .map(|r| format!("; refit of run {r} (gaitd-train refit)"))
+                .unwrap_or_default()
+        )),
         metrics,
     });
     man

@@ -23,7 +23,8 @@ enum Cmd {
     /// Collect, clone, DAgger, train dynamics/reward/value, export, report, into a new --out
     /// (data/, checkpoints/, weights/, report/).
     Run {
-        /// full (make train), quick (minutes) or smoke (seconds, for the tests).
+        /// full (make train), quick (minutes), smoke (seconds, for the tests) or a preset file
+        /// (.toml, every field).
         #[arg(long, default_value = "full")]
         preset: String,
         /// A new directory; default target/train/run-<unix time>.
@@ -38,6 +39,21 @@ enum Cmd {
         /// Expert configuration (TOML, as gaitd-expert --config).
         #[arg(long)]
         expert_config: Option<PathBuf>,
+    },
+    /// A named preset as TOML, to start a preset file from (`--preset FILE.toml`).
+    Preset { name: String },
+    /// The stages after the DAgger rounds again (the policy's final fit on the aggregate, the
+    /// planner's models, export, report), with a preset's epochs, on a finished run's data and
+    /// networks: into a new --out, written whole or not at all.
+    Refit {
+        /// The finished run (data/, checkpoints/, weights/, report/metrics.json).
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Its seed, hold-out share, hidden sizes, horizon and γ must be the run's.
+        #[arg(long, default_value = "full")]
+        preset: String,
     },
     /// The cloned policy in closed loop through the real processes (`gaitd --mode policy`
     /// beside `gaitd-sim --lockstep`): the named gaits at each speed and random gait vectors.
@@ -121,9 +137,52 @@ fn closed_loop(
     Ok(())
 }
 
+/// Where a run or refit left its weights and report, or why it failed (exit 1).
+fn finished(out: &Path, result: anyhow::Result<pipeline::Metrics>) -> ExitCode {
+    match result {
+        Ok(m) => {
+            println!(
+                "weights in {}, report in {} ({:.1} min in all)",
+                out.join("weights").display(),
+                out.join("report/metrics.md").display(),
+                m.total_s / 60.0
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("gaitd-train: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Preset { name } => match Preset::by_name(&name).map(|p| toml::to_string(&p)) {
+            Ok(Ok(t)) => {
+                print!("{t}");
+                ExitCode::SUCCESS
+            }
+            Ok(Err(e)) => {
+                eprintln!("gaitd-train: {e}");
+                ExitCode::from(1)
+            }
+            Err(e) => {
+                eprintln!("gaitd-train: {e}");
+                ExitCode::from(2)
+            }
+        },
+        Cmd::Refit { run, out, preset } => {
+            let p = match Preset::load(&preset) {
+                Ok(p) => p,
+                Err(e) => {
+                    eprintln!("gaitd-train: {e:#}");
+                    return ExitCode::from(2);
+                }
+            };
+            finished(&out, pipeline::refit(&run, &out, &p))
+        }
         Cmd::Evaluate { run, weights } => match evaluate(&run, weights) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
@@ -163,10 +222,10 @@ fn main() -> ExitCode {
             expert_noise,
             expert_config,
         } => {
-            let mut p = match Preset::by_name(&preset) {
+            let mut p = match Preset::load(&preset) {
                 Ok(p) => p,
                 Err(e) => {
-                    eprintln!("gaitd-train: {e}");
+                    eprintln!("gaitd-train: {e:#}");
                     return ExitCode::from(2);
                 }
             };
@@ -195,21 +254,7 @@ fn main() -> ExitCode {
                 },
             };
             let out = out.unwrap_or_else(pipeline::default_out);
-            match pipeline::run(&out, &p, &expert) {
-                Ok(m) => {
-                    println!(
-                        "weights in {}, report in {} ({:.1} min)",
-                        out.join("weights").display(),
-                        out.join("report/metrics.md").display(),
-                        m.total_s / 60.0
-                    );
-                    ExitCode::SUCCESS
-                }
-                Err(e) => {
-                    eprintln!("gaitd-train: {e:#}");
-                    ExitCode::from(1)
-                }
-            }
+            finished(&out, pipeline::run(&out, &p, &expert))
         }
     }
 }

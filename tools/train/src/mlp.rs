@@ -11,7 +11,7 @@ use candle_nn::{Linear, Module, Optimizer, VarBuilder, VarMap};
 use gaitd_weights::{Activation, Layer, Network};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_core::{RngCore, SeedableRng};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 pub struct Mlp {
     layers: Vec<Linear>,
@@ -93,15 +93,21 @@ pub struct FitOptions {
     /// An epoch is this many samples drawn afresh from the shuffled training set (consecutive
     /// ticks are nearly the same sample); 0 means all of them.
     pub samples_per_epoch: usize,
+    /// AdamW's decoupled weight decay.
+    pub weight_decay: f64,
 }
 
 /// What one fit did.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Curve {
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::vec")]
     pub train: Vec<f64>,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::vec")]
     pub val: Vec<f64>,
     pub best_epoch: usize,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::f64")]
     pub best_val: f64,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::vec")]
     pub epoch_s: Vec<f64>,
     pub samples: usize,
     pub val_samples: usize,
@@ -148,7 +154,7 @@ pub fn fit(
         vars.all_vars(),
         candle_nn::ParamsAdamW {
             lr: opts.lr,
-            weight_decay: 0.0,
+            weight_decay: opts.weight_decay,
             ..Default::default()
         },
     )?;
@@ -284,6 +290,7 @@ mod tests {
             lr_halving: 100,
             seed: 1,
             samples_per_epoch: 0,
+            weight_decay: 0.0,
         };
         // Every 8th point is held out.
         let (held, fitted): (Vec<f32>, Vec<f32>) = {

@@ -13,7 +13,7 @@ use gaitd_weights::obs::NUM_JOINTS;
 use gaitd_weights::obs::{slot, OBS_DIM};
 use gaitd_weights::{Dreamer, Network, Normalisation};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::dagger::{self, Success};
 use crate::dataset::{self, Episode};
@@ -22,7 +22,7 @@ use crate::roles::{self, Corpus, DynamicsMetrics, PolicyMetrics, TermMetrics};
 use crate::targets::{self, TERMS};
 
 /// How much of everything: `full` is `make train`, `smoke` the test suite's seconds-long run.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Preset {
     pub name: String,
     pub seed: u64,
@@ -39,7 +39,24 @@ pub struct Preset {
     pub dagger_episode_s: f64,
     pub policy_epochs: usize,
     pub dagger_epochs: usize,
-    /// The estimator's epochs in a DAgger round (it trains on from the last round).
+    /// After the last round: the policy trains on the whole aggregate this many epochs more
+    /// (no new rollouts; 0: none).
+    #[serde(default)]
+    pub final_policy_epochs: usize,
+    /// The final fit starts from fresh parameters (classic DAgger: one fit on the aggregate)
+    /// instead of training on.
+    #[serde(default)]
+    pub final_policy_fresh: bool,
+    /// AdamW weight decay of every policy fit.
+    #[serde(default)]
+    pub policy_weight_decay: f64,
+    /// Gaussian noise (units of each slot's std) on the physical slots of the policy's
+    /// training inputs; the grounded slots (command, gait, clock, actions) stay exact.
+    #[serde(default)]
+    pub policy_input_noise: f32,
+    /// The estimator's epochs in a DAgger round (it trains on from the last round; reports of
+    /// runs from before it was its own field read 0).
+    #[serde(default)]
     pub dagger_estimator_epochs: usize,
     pub model_epochs: usize,
     pub batch: usize,
@@ -58,6 +75,52 @@ pub struct Preset {
 }
 
 impl Preset {
+    /// A named preset, or a preset file (TOML with every field of `Preset`; how the
+    /// experiments under `results/experiments/` name their recipes).
+    pub fn load(name_or_file: &str) -> Result<Preset> {
+        if !name_or_file.ends_with(".toml") {
+            return Preset::by_name(name_or_file);
+        }
+        let text = std::fs::read_to_string(name_or_file).with_context(|| name_or_file.to_string())?;
+        let p: Preset = toml::from_str(&text).with_context(|| name_or_file.to_string())?;
+        p.validate().with_context(|| name_or_file.to_string())?;
+        Ok(p)
+    }
+
+    fn validate(&self) -> Result<()> {
+        let checks: [(&str, bool, &str); 8] = [
+            (
+                "hidden",
+                !self.hidden.is_empty() && !self.hidden.contains(&0),
+                "non-empty, every size > 0",
+            ),
+            ("batch", self.batch > 0, "> 0"),
+            ("patience", self.patience > 0, "> 0"),
+            ("horizon", self.horizon > 0, "> 0"),
+            ("holdout", self.holdout > 0.0 && self.holdout < 1.0, "in (0, 1)"),
+            ("gamma", self.gamma > 0.0 && self.gamma < 1.0, "in (0, 1)"),
+            (
+                "policy_weight_decay",
+                self.policy_weight_decay.is_finite() && self.policy_weight_decay >= 0.0,
+                ">= 0",
+            ),
+            (
+                "policy_input_noise",
+                self.policy_input_noise.is_finite() && self.policy_input_noise >= 0.0,
+                ">= 0",
+            ),
+        ];
+        for (field, ok, want) in checks {
+            if !ok {
+                bail!("preset field {field} must be {want}");
+            }
+        }
+        if !(self.expert_noise.is_finite() && (0.0..=1.0).contains(&self.expert_noise)) {
+            bail!("preset field expert_noise must be in [0, 1]");
+        }
+        Ok(())
+    }
+
     pub fn by_name(name: &str) -> Result<Preset> {
         let full = Preset {
             name: "full".into(),
@@ -73,8 +136,14 @@ impl Preset {
             dagger_episode_s: 10.0,
             policy_epochs: 10,
             dagger_epochs: 4,
+            // Measured: 12 more epochs on the aggregate (from round 8's parameters) or 20 from
+            // fresh ones kept fewer cells up than the last round (results/experiments/).
+            final_policy_epochs: 0,
+            final_policy_fresh: false,
+            policy_weight_decay: 0.0,
+            policy_input_noise: 0.0,
             dagger_estimator_epochs: 4,
-            model_epochs: 8,
+            model_epochs: 24,
             batch: 512,
             samples_per_epoch: 150_000,
             patience: 3,
@@ -96,6 +165,7 @@ impl Preset {
                 dagger_episodes: 12,
                 policy_epochs: 6,
                 dagger_epochs: 3,
+                final_policy_epochs: 0,
                 dagger_estimator_epochs: 3,
                 model_epochs: 4,
                 check_random: 4,
@@ -112,6 +182,7 @@ impl Preset {
                 dagger_episode_s: 1.0,
                 policy_epochs: 1,
                 dagger_epochs: 1,
+                final_policy_epochs: 1,
                 dagger_estimator_epochs: 1,
                 model_epochs: 1,
                 batch: 64,
@@ -123,18 +194,18 @@ impl Preset {
                 check_window_s: 0.3,
                 ..full
             },
-            other => bail!("unknown preset {other:?} (full, quick or smoke)"),
+            other => bail!("unknown preset {other:?} (full, quick, smoke or a .toml file)"),
         })
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Stage {
     pub name: String,
     pub seconds: f64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DataSummary {
     pub source: String,
     pub episodes: usize,
@@ -142,15 +213,18 @@ pub struct DataSummary {
     pub falls: usize,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Round {
     pub round: usize,
+    /// The final fit on the aggregate: this round collected no new data.
+    #[serde(default)]
+    pub final_fit: bool,
     pub policy: PolicyMetrics,
     pub success: Option<Success>,
 }
 
 /// Everything the report shows (`metrics.json`).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Metrics {
     pub preset: Preset,
     pub cpu: String,
@@ -164,10 +238,16 @@ pub struct Metrics {
     /// The estimator's fit on the expert data (held out), and its error on every held-out
     /// episode at the end (DAgger's states included): R² and RMS m/s of vx, vy, vz.
     pub estimator: TermMetrics,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::vec")]
     pub estimator_final_r2: Vec<f64>,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::vec")]
     pub estimator_final_rmse: Vec<f64>,
     pub stages: Vec<Stage>,
     pub total_s: f64,
+    /// Set by `refit`: the name of the run whose data and DAgger rounds these models were
+    /// fitted on again.
+    #[serde(default)]
+    pub refit_of: Option<String>,
 }
 
 struct Clock {
@@ -196,7 +276,17 @@ fn fit_opts(p: &Preset, epochs: usize, lr: f64, seed: u64) -> FitOptions {
         lr_halving: (epochs / 2).max(2),
         seed,
         samples_per_epoch: p.samples_per_epoch,
+        weight_decay: 0.0,
     }
+}
+
+/// The policy's fits: the preset's weight decay and input noise.
+fn policy_opts(p: &Preset, epochs: usize, lr: f64, seed: u64) -> (FitOptions, f32) {
+    let o = FitOptions {
+        weight_decay: p.policy_weight_decay,
+        ..fit_opts(p, epochs, lr, seed)
+    };
+    (o, p.policy_input_noise)
 }
 
 fn summary(name: &str, eps: &[Episode]) -> DataSummary {
@@ -232,18 +322,26 @@ fn fill_estimates(est: &Estimator, episodes: &mut [Episode]) {
         .for_each(|e| crate::frames::fill_estimates(est, &mut e.frames));
 }
 
-pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
-    if out.exists() {
-        bail!(
-            "{} exists: a training run writes a new directory (it never overwrites weights)",
-            out.display()
-        );
+impl Clock {
+    /// The clock of a run or refit into `out`, which must not exist yet (nothing is ever
+    /// overwritten).
+    fn start(out: &Path, what: &str) -> Result<(Instant, Clock)> {
+        if out.exists() {
+            bail!(
+                "{} exists: a {what} writes a new directory (it never overwrites weights)",
+                out.display()
+            );
+        }
+        let clock = Clock {
+            stages: Vec::new(),
+            at: Instant::now(),
+        };
+        Ok((Instant::now(), clock))
     }
-    let t0 = Instant::now();
-    let mut clock = Clock {
-        stages: Vec::new(),
-        at: Instant::now(),
-    };
+}
+
+pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
+    let (t0, mut clock) = Clock::start(out, "training run")?;
     std::fs::create_dir_all(out.join("checkpoints")).with_context(|| format!("{}", out.display()))?;
     let space = gaitd_expert::action_space::ActionSpace::default();
     let q_nominal: [f32; NUM_JOINTS] = space.q_nominal.map(|v| v as f32);
@@ -307,37 +405,15 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     let (mut policy, pm) = roles::train_policy(
         &corpus,
         &policy_net,
-        &fit_opts(p, p.policy_epochs, 1e-3, p.seed),
+        policy_opts(p, p.policy_epochs, 1e-3, p.seed),
         Some(&ck("policy-0")),
     )?;
     clock.lap("behaviour cloning");
-    let specs = dagger::check_specs(
-        p.check_gaits,
-        &p.check_speeds,
-        p.check_random,
-        p.check_window_s,
-        p.seed + 1000,
-    );
-    let expert_check = dagger::expert_results(&specs)?;
-    let check = |policy: &Network,
-                 estimator: &Network,
-                 corpus: &Corpus,
-                 round: usize|
-     -> Result<Option<Success>> {
-        if specs.is_empty() {
-            return Ok(None);
-        }
-        let d = clone_dreamer(p, corpus, policy, estimator)?;
-        let s = dagger::success(&d, &specs, &expert_check)?;
-        eprintln!(
-            "round {round}: the clone stayed up in {}/{} cells the expert stayed up in; vx error {:.3} (expert {:.3}) m/s where both did",
-            s.clone_up, s.expert_up, s.clone_vx_err, s.expert_vx_err
-        );
-        Ok(Some(s))
-    };
+    let check = Check::new(p)?;
     let mut rounds = vec![Round {
         round: 0,
-        success: check(&policy, &estimator_net, &corpus, 0)?,
+        final_fit: false,
+        success: check.run(p, &corpus, &policy, &estimator_net, 0)?,
         policy: pm,
     }];
     clock.lap("closed-loop check 0");
@@ -375,19 +451,130 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         fill_estimates(&estimator, &mut corpus.episodes);
         corpus.renormalise();
         clock.lap(&format!("dagger {r} estimator"));
-        let opts = fit_opts(p, p.dagger_epochs, 5e-4, p.seed + r as u64);
-        let (next, pm) = roles::train_policy(&corpus, &policy_net, &opts, Some(&ck(&format!("policy-{r}"))))?;
+        let opts = policy_opts(p, p.dagger_epochs, 5e-4, p.seed + r as u64);
+        let (next, pm) = roles::train_policy(&corpus, &policy_net, opts, Some(&ck(&format!("policy-{r}"))))?;
         policy = next;
         clock.lap(&format!("dagger {r} training"));
         rounds.push(Round {
             round: r,
-            success: check(&policy, &estimator_net, &corpus, r)?,
+            final_fit: false,
+            success: check.run(p, &corpus, &policy, &estimator_net, r)?,
+            policy: pm,
+        });
+        clock.lap(&format!("closed-loop check {r}"));
+    }
+    let so_far = SoFar {
+        data,
+        rounds,
+        estimator: estimator_fit,
+        stages: Vec::new(),
+        seconds: 0.0,
+        refit_of: None,
+    };
+    finish(
+        out,
+        p,
+        &corpus,
+        &policy_net,
+        policy,
+        estimator_net,
+        so_far,
+        &check,
+        clock,
+        t0,
+    )
+}
+
+/// The closed-loop check of the clone after each round: its episodes and the expert's
+/// results on them, run once.
+struct Check {
+    specs: Vec<(String, gaitd_expert::episode::EpisodeSpec)>,
+    expert: Vec<gaitd_expert::episode::EpisodeResult>,
+}
+
+impl Check {
+    fn new(p: &Preset) -> Result<Check> {
+        let specs = dagger::check_specs(
+            p.check_gaits,
+            &p.check_speeds,
+            p.check_random,
+            p.check_window_s,
+            p.seed + 1000,
+        );
+        let expert = dagger::expert_results(&specs)?;
+        Ok(Check { specs, expert })
+    }
+
+    fn run(
+        &self,
+        p: &Preset,
+        corpus: &Corpus,
+        policy: &Network,
+        estimator: &Network,
+        round: usize,
+    ) -> Result<Option<Success>> {
+        if self.specs.is_empty() {
+            return Ok(None);
+        }
+        let d = clone_dreamer(p, corpus, policy, estimator)?;
+        let s = dagger::success(&d, &self.specs, &self.expert)?;
+        eprintln!(
+            "round {round}: the clone stayed up in {}/{} cells the expert stayed up in; vx error {:.3} (expert {:.3}) m/s where both did",
+            s.clone_up, s.expert_up, s.clone_vx_err, s.expert_vx_err
+        );
+        Ok(Some(s))
+    }
+}
+
+/// What the stages before `finish` measured (from this run, or from the run `refit` fits on).
+struct SoFar {
+    data: Vec<DataSummary>,
+    rounds: Vec<Round>,
+    estimator: TermMetrics,
+    stages: Vec<Stage>,
+    seconds: f64,
+    refit_of: Option<String>,
+}
+
+/// The stages after the DAgger rounds, shared by `run` and `refit`: the policy's final fit on
+/// the aggregate, the planner's models on everything, export and report.
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    out: &Path,
+    p: &Preset,
+    corpus: &Corpus,
+    policy_net: &roles::PolicyNet,
+    mut policy: Network,
+    estimator_net: Network,
+    mut so_far: SoFar,
+    check: &Check,
+    mut clock: Clock,
+    t0: Instant,
+) -> Result<Metrics> {
+    let ck = |n: &str| out.join("checkpoints").join(format!("{n}.safetensors"));
+    // 5. The policy on the whole aggregate once more: every round so far trained a few epochs
+    // on a growing set, so the last round's data was seen least.
+    if p.final_policy_epochs > 0 {
+        let r = so_far.rounds.len();
+        let (net, lr) = if p.final_policy_fresh {
+            (&roles::PolicyNet::new(&p.hidden)?, 1e-3)
+        } else {
+            (policy_net, 5e-4)
+        };
+        let opts = policy_opts(p, p.final_policy_epochs, lr, p.seed + 500);
+        let (next, pm) = roles::train_policy(corpus, net, opts, Some(&ck(&format!("policy-{r}"))))?;
+        policy = next;
+        clock.lap("final policy fit");
+        so_far.rounds.push(Round {
+            round: r,
+            final_fit: true,
+            success: check.run(p, corpus, &policy, &estimator_net, r)?,
             policy: pm,
         });
         clock.lap(&format!("closed-loop check {r}"));
     }
 
-    // 5. The planner's models, on everything.
+    // 6. The planner's models, on everything.
     let train_eps: Vec<&Episode> = corpus.train.iter().map(|&i| &corpus.episodes[i]).collect();
     let raw: Vec<[f32; TERMS]> = train_eps
         .iter()
@@ -398,44 +585,158 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     let horizon_cut = (0.01f32.ln() / p.gamma.ln()).ceil() as usize;
     let ret = targets::returns(&corpus.episodes, &scales, p.gamma, &fall_reward, horizon_cut);
     let opts = fit_opts(p, p.model_epochs, 1e-3, p.seed + 100);
-    let (dynamics, dm) = roles::train_dynamics(&corpus, &p.hidden, p.horizon, &opts, Some(&ck("dynamics")))?;
+    let (dynamics, dm) = roles::train_dynamics(corpus, &p.hidden, p.horizon, &opts, Some(&ck("dynamics")))?;
     clock.lap("dynamics");
-    let (reward, rm) = roles::train_reward(&corpus, &ret, &p.hidden, &opts, Some(&ck("reward")))?;
+    let (reward, rm) = roles::train_reward(corpus, &ret, &p.hidden, &opts, Some(&ck("reward")))?;
     clock.lap("reward");
-    let (value, vm) = roles::train_value(&corpus, &ret, &p.hidden, &opts, Some(&ck("value")))?;
+    let (value, vm) = roles::train_value(corpus, &ret, &p.hidden, &opts, Some(&ck("value")))?;
     clock.lap("value");
 
-    // 6. Export and report.
-    let (final_r2, final_rmse) = roles::estimate_error(&corpus);
+    // 7. Export and report.
+    let (final_r2, final_rmse) = roles::estimate_error(corpus);
     let mut metrics = Metrics {
         preset: p.clone(),
         cpu: crate::report::cpu(),
-        data,
+        data: so_far.data,
         reward_scales: scales,
         fall_reward,
-        rounds,
+        rounds: so_far.rounds,
         dynamics: dm,
         reward: rm,
         value: vm,
-        estimator: estimator_fit,
+        estimator: so_far.estimator,
         estimator_final_r2: final_r2,
         estimator_final_rmse: final_rmse,
         stages: Vec::new(),
         total_s: 0.0,
+        refit_of: so_far.refit_of,
     };
     let weights = out.join("weights");
     crate::export::write(
         &weights,
         p,
-        &corpus,
+        corpus,
         &metrics,
         [&policy, &dynamics, &reward, &value, &estimator_net],
     )?;
     clock.lap("export");
-    metrics.stages = clock.stages.clone();
-    metrics.total_s = t0.elapsed().as_secs_f64();
+    so_far.stages.extend(clock.stages);
+    metrics.stages = so_far.stages;
+    metrics.total_s = so_far.seconds + t0.elapsed().as_secs_f64();
     crate::report::write(&out.join("report"), &metrics)?;
     Ok(metrics)
+}
+
+/// `gaitd-train refit`: the stages after the DAgger rounds (the policy's final fit, the
+/// planner's models, export, report) again, with preset `p`, on the data and the networks of
+/// the finished run in `run`, into a new directory `out` (written whole or not at all). The
+/// run's episodes get its final estimator's estimates and its normalisation, as its last round
+/// left them, so the models fit on what the run's own last stages saw.
+pub fn refit(run: &Path, out: &Path, p: &Preset) -> Result<Metrics> {
+    let (t0, clock) = Clock::start(out, "refit")?;
+    let old: Metrics = serde_json::from_str(
+        &std::fs::read_to_string(run.join("report/metrics.json"))
+            .with_context(|| format!("{}: not a finished training run", run.display()))?,
+    )
+    .with_context(|| format!("{}/report/metrics.json", run.display()))?;
+    let q = &old.preset;
+    if (q.seed, q.holdout, &q.hidden, q.horizon, q.gamma)
+        != (p.seed, p.holdout, &p.hidden, p.horizon, p.gamma)
+    {
+        bail!(
+            "the run was made with seed {}, hold-out {}, hidden {:?}, horizon {}, γ {}; the preset {:?} has {}, {}, {:?}, {}, {}: a refit keeps the run's split and shapes",
+            q.seed, q.holdout, q.hidden, q.horizon, q.gamma, p.name, p.seed, p.holdout, p.hidden, p.horizon, p.gamma
+        );
+    }
+    let weights = gaitd_weights::load(&run.join("weights"))
+        .map_err(|e| anyhow::anyhow!("{}/weights: {e}", run.display()))?;
+    let space = gaitd_expert::action_space::ActionSpace::default();
+    let q_nominal: [f32; NUM_JOINTS] = space.q_nominal.map(|v| v as f32);
+    let norm = weights.manifest.normalisation.clone();
+    let estimator = Estimator::new(&weights.estimator, &norm, Kernel::best())?;
+    let (mut episodes, mut train, mut val) = (Vec::new(), Vec::new(), Vec::new());
+    for (r, d) in old.data.iter().enumerate() {
+        let mut eps = dataset::load(
+            &run.join("data").join(&d.source),
+            r,
+            &q_nominal,
+            space.clip as f32,
+        )?;
+        if eps.len() != d.episodes {
+            bail!(
+                "{}: {} episodes, the run's report says {}",
+                d.source,
+                eps.len(),
+                d.episodes
+            );
+        }
+        fill_estimates(&estimator, &mut eps);
+        let (tr, va) = targets::split(eps.len(), p.holdout, targets::split_seed(p.seed, r));
+        train.extend(tr.into_iter().map(|i| episodes.len() + i));
+        val.extend(va.into_iter().map(|i| episodes.len() + i));
+        episodes.extend(eps);
+    }
+    let to_array = |v: &[f32]| -> Result<[f32; OBS_DIM]> {
+        v.try_into()
+            .map_err(|_| anyhow::anyhow!("the run's normalisation has {} slots, not {OBS_DIM}", v.len()))
+    };
+    let corpus = Corpus::with_stats(
+        episodes,
+        train,
+        val,
+        to_array(&norm.obs_mean)?,
+        to_array(&norm.obs_std)?,
+    );
+    let partial = out.with_extension("partial");
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).with_context(|| format!("{}", partial.display()))?;
+    }
+    std::fs::create_dir_all(partial.join("checkpoints")).with_context(|| format!("{}", partial.display()))?;
+    link_tree(&run.join("data"), &partial.join("data"))?;
+    let last = old.rounds.len().saturating_sub(1);
+    let mut policy_net = roles::PolicyNet::new(&p.hidden)?;
+    let ckpt = run.join(format!("checkpoints/policy-{last}.safetensors"));
+    policy_net
+        .load(&ckpt)
+        .with_context(|| format!("{}", ckpt.display()))?;
+    let check = Check::new(p)?;
+    let so_far = SoFar {
+        data: old.data,
+        rounds: old.rounds,
+        estimator: old.estimator,
+        stages: old.stages,
+        seconds: old.total_s,
+        refit_of: run.file_name().map(|n| n.to_string_lossy().into_owned()),
+    };
+    let m = finish(
+        &partial,
+        p,
+        &corpus,
+        &policy_net,
+        weights.policy.clone(),
+        weights.estimator.clone(),
+        so_far,
+        &check,
+        clock,
+        t0,
+    )?;
+    std::fs::rename(&partial, out).with_context(|| format!("{} → {}", partial.display(), out.display()))?;
+    Ok(m)
+}
+
+/// `to` as a copy of the tree `from`, by hard links where the file system allows.
+fn link_tree(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).with_context(|| format!("{}", to.display()))?;
+    for entry in std::fs::read_dir(from).with_context(|| format!("{}", from.display()))? {
+        let entry = entry?;
+        let (src, dst) = (entry.path(), to.join(entry.file_name()));
+        if entry.file_type()?.is_dir() {
+            link_tree(&src, &dst)?;
+        } else if std::fs::hard_link(&src, &dst).is_err() {
+            std::fs::copy(&src, &dst).with_context(|| format!("{} → {}", src.display(), dst.display()))?;
+        }
+    }
+    Ok(())
 }
 
 /// The 1st percentile of each scaled term: what a fallen robot is charged per tick.
@@ -460,4 +761,36 @@ pub fn default_out() -> PathBuf {
         .map(|d| d.as_secs())
         .unwrap_or(0);
     PathBuf::from(format!("target/train/run-{secs}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_preset_file_round_trips_and_bad_fields_are_named() {
+        let dir = std::env::temp_dir().join(format!("gaitd-train-preset-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let full = Preset::by_name("full").unwrap();
+        let file = dir.join("p.toml");
+        std::fs::write(&file, toml::to_string(&full).unwrap()).unwrap();
+        let back = Preset::load(file.to_str().unwrap()).unwrap();
+        assert_eq!(
+            serde_json::to_value(&back).unwrap(),
+            serde_json::to_value(&full).unwrap()
+        );
+        let bad = Preset {
+            holdout: 1.5,
+            ..full.clone()
+        };
+        std::fs::write(&file, toml::to_string(&bad).unwrap()).unwrap();
+        let e = format!("{:#}", Preset::load(file.to_str().unwrap()).unwrap_err());
+        assert!(e.contains("preset field holdout must be in (0, 1)"), "{e}");
+        std::fs::write(&file, "name = \"x\"\n").unwrap();
+        let e = format!("{:#}", Preset::load(file.to_str().unwrap()).unwrap_err());
+        assert!(e.contains("missing field"), "{e}");
+        let e = Preset::load("fast").unwrap_err().to_string();
+        assert!(e.contains("unknown preset \"fast\""), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

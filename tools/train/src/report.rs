@@ -40,6 +40,12 @@ pub fn markdown(m: &Metrics) -> String {
         p.hidden,
         m.total_s / 60.0
     );
+    if let Some(run) = &m.refit_of {
+        let _ = writeln!(
+            s,
+            "Refit (`gaitd-train refit`) of run `{run}`: its data, DAgger rounds and estimator; the final policy fit and the dynamics, reward and value are this preset's. The stages below are the run's, then the refit's.\n"
+        );
+    }
     s.push_str("## Data\n\n| source | episodes | ticks | falls |\n|---|---|---|---|\n");
     for d in &m.data {
         let _ = writeln!(s, "| {} | {} | {} | {} |", d.source, d.episodes, d.ticks, d.falls);
@@ -66,8 +72,13 @@ pub fn markdown(m: &Metrics) -> String {
         let c = &r.policy.curve;
         let _ = writeln!(
             s,
-            "| {} | {:.4} | {up} | {ve} | {ee} | {} (best {}) | {:.1} |",
+            "| {}{} | {:.4} | {up} | {ve} | {ee} | {} (best {}) | {:.1} |",
             r.round,
+            if r.final_fit {
+                " (final fit on all data)"
+            } else {
+                ""
+            },
             r.policy.relative_action_error,
             c.train.len(),
             c.best_epoch,

@@ -15,7 +15,7 @@ use anyhow::Result;
 use candle_core::Tensor;
 use gaitd_weights::obs::{slot, ACTION_DIM, HISTORY, OBS_DIM};
 use gaitd_weights::Network;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::dataset::Episode;
 use crate::frames::history_into;
@@ -55,6 +55,17 @@ impl Corpus {
     pub fn new(episodes: Vec<Episode>, train: Vec<usize>, val: Vec<usize>) -> Corpus {
         let tr: Vec<&Episode> = train.iter().map(|&i| &episodes[i]).collect();
         let (mean, std) = crate::targets::obs_moments(&tr);
+        Corpus::with_stats(episodes, train, val, mean, std)
+    }
+
+    /// The corpus normalised with given statistics (a finished run's, for `refit`).
+    pub fn with_stats(
+        episodes: Vec<Episode>,
+        train: Vec<usize>,
+        val: Vec<usize>,
+        mean: [f32; OBS_DIM],
+        std: [f32; OBS_DIM],
+    ) -> Corpus {
         let norm = episodes
             .iter()
             .map(|e| {
@@ -145,9 +156,10 @@ pub fn r2(pred: &[f32], truth: &[f32], cols: usize) -> Vec<f64> {
         .collect()
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PolicyMetrics {
     /// Held-out Σ_j MSE_j / Σ_j Var_j of the expert's actions.
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::f64")]
     pub relative_action_error: f64,
     pub curve: Curve,
 }
@@ -169,15 +181,23 @@ impl PolicyNet {
         let (vars, net) = new_net(&hidden_sizes(HISTORY * OBS_DIM, hidden, ACTION_DIM))?;
         Ok(PolicyNet { vars, net })
     }
+
+    /// The parameters of a checkpoint written by `train_policy` (same shapes).
+    pub fn load(&mut self, checkpoint: &Path) -> Result<()> {
+        self.vars.load(checkpoint)?;
+        Ok(())
+    }
 }
 
 /// Trains (or trains on) the policy on every episode of the corpus.
+/// `opts.1`: the input noise (see `Preset::policy_input_noise`), training batches only.
 pub fn train_policy(
     c: &Corpus,
     p: &PolicyNet,
-    opts: &FitOptions,
+    opts: (FitOptions, f32),
     ckpt: Option<&Path>,
 ) -> Result<(Network, PolicyMetrics)> {
+    let (opts, noise) = (&opts.0, opts.1);
     let tail = |e: &Episode| if e.fell { PRE_FALL_DROP } else { 0 };
     let tr = c.samples(&c.train, tail);
     let va = c.samples(&c.val, tail);
@@ -193,8 +213,13 @@ pub fn train_policy(
         }
         Ok((tensor(x, idx.len(), w)?, tensor(y, idx.len(), ACTION_DIM)?))
     };
+    let phys = physical_mask();
+    let noise_mask = tensor((0..w).map(|i| phys[i % OBS_DIM] * noise).collect(), 1, w)?;
     let curve = fit("policy", vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
-        let (x, y) = batch(if val { &va } else { &tr }, idx)?;
+        let (mut x, y) = batch(if val { &va } else { &tr }, idx)?;
+        if !val && noise > 0.0 {
+            x = (&x + x.randn_like(0.0, 1.0)?.broadcast_mul(&noise_mask)?)?;
+        }
         (net.forward(&x)? - y)?.sqr()?.mean_all()
     })?;
     // Held-out relative error.
@@ -228,7 +253,7 @@ pub fn train_policy(
     ))
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DynamicsMetrics {
     pub horizon: usize,
     /// Per physical slot group: held-out RMS error in units of each slot's std, one step and
@@ -237,12 +262,16 @@ pub struct DynamicsMetrics {
     pub curve: Curve,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct GroupError {
     pub group: String,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::f64")]
     pub one_step: f64,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::f64")]
     pub one_step_zero_change: f64,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::f64")]
     pub multi_step: f64,
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::f64")]
     pub multi_step_zero_change: f64,
 }
 
@@ -380,12 +409,14 @@ pub fn train_dynamics(
     ))
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TermMetrics {
     /// Held-out R² per output (reward and value: velocity, energy, angular velocity, action
     /// continuity; estimator: vx, vy, vz).
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::vec")]
     pub r2: Vec<f64>,
     /// Held-out RMS error per output, in the target's units.
+    #[serde(deserialize_with = "gaitd_expert::nan_as_null::vec")]
     pub rmse: Vec<f64>,
     pub curve: Curve,
 }
