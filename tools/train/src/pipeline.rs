@@ -23,6 +23,7 @@ use crate::targets::{self, TERMS};
 
 /// How much of everything: `full` is `make train`, `smoke` the test suite's seconds-long run.
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Preset {
     pub name: String,
     pub seed: u64,
@@ -505,6 +506,14 @@ impl Check {
         Ok(Check { specs, expert })
     }
 
+    /// No check: `run` gives `None`.
+    fn none() -> Check {
+        Check {
+            specs: Vec::new(),
+            expert: Vec::new(),
+        }
+    }
+
     fn run(
         &self,
         p: &Preset,
@@ -699,7 +708,12 @@ pub fn refit(run: &Path, out: &Path, p: &Preset) -> Result<Metrics> {
     policy_net
         .load(&ckpt)
         .with_context(|| format!("{}", ckpt.display()))?;
-    let check = Check::new(p)?;
+    // The check (the expert's episodes first) only runs after a final policy fit.
+    let check = if p.final_policy_epochs > 0 {
+        Check::new(p)?
+    } else {
+        Check::none()
+    };
     let so_far = SoFar {
         data: old.data,
         rounds: old.rounds,
@@ -786,6 +800,13 @@ mod tests {
         std::fs::write(&file, toml::to_string(&bad).unwrap()).unwrap();
         let e = format!("{:#}", Preset::load(file.to_str().unwrap()).unwrap_err());
         assert!(e.contains("preset field holdout must be in (0, 1)"), "{e}");
+        // A misspelt field is an error, not a default.
+        let text = toml::to_string(&full)
+            .unwrap()
+            .replace("policy_input_noise", "policy_input_nosie");
+        std::fs::write(&file, text).unwrap();
+        let e = format!("{:#}", Preset::load(file.to_str().unwrap()).unwrap_err());
+        assert!(e.contains("unknown field `policy_input_nosie`"), "{e}");
         std::fs::write(&file, "name = \"x\"\n").unwrap();
         let e = format!("{:#}", Preset::load(file.to_str().unwrap()).unwrap_err());
         assert!(e.contains("missing field"), "{e}");
