@@ -281,13 +281,12 @@ fn fit_opts(p: &Preset, epochs: usize, lr: f64, seed: u64) -> FitOptions {
     }
 }
 
-/// The policy's fits: the preset's weight decay and input noise.
-fn policy_opts(p: &Preset, epochs: usize, lr: f64, seed: u64) -> (FitOptions, f32) {
-    let o = FitOptions {
+/// The policy's fits: the preset's weight decay (its input noise goes to `train_policy`).
+fn policy_opts(p: &Preset, epochs: usize, lr: f64, seed: u64) -> FitOptions {
+    FitOptions {
         weight_decay: p.policy_weight_decay,
         ..fit_opts(p, epochs, lr, seed)
-    };
-    (o, p.policy_input_noise)
+    }
 }
 
 fn summary(name: &str, eps: &[Episode]) -> DataSummary {
@@ -406,7 +405,8 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     let (mut policy, pm) = roles::train_policy(
         &corpus,
         &policy_net,
-        policy_opts(p, p.policy_epochs, 1e-3, p.seed),
+        &policy_opts(p, p.policy_epochs, 1e-3, p.seed),
+        p.policy_input_noise,
         Some(&ck("policy-0")),
     )?;
     clock.lap("behaviour cloning");
@@ -453,7 +453,13 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         corpus.renormalise();
         clock.lap(&format!("dagger {r} estimator"));
         let opts = policy_opts(p, p.dagger_epochs, 5e-4, p.seed + r as u64);
-        let (next, pm) = roles::train_policy(&corpus, &policy_net, opts, Some(&ck(&format!("policy-{r}"))))?;
+        let (next, pm) = roles::train_policy(
+            &corpus,
+            &policy_net,
+            &opts,
+            p.policy_input_noise,
+            Some(&ck(&format!("policy-{r}"))),
+        )?;
         policy = next;
         clock.lap(&format!("dagger {r} training"));
         rounds.push(Round {
@@ -571,7 +577,13 @@ fn finish(
             (policy_net, 5e-4)
         };
         let opts = policy_opts(p, p.final_policy_epochs, lr, p.seed + 500);
-        let (next, pm) = roles::train_policy(corpus, net, opts, Some(&ck(&format!("policy-{r}"))))?;
+        let (next, pm) = roles::train_policy(
+            corpus,
+            net,
+            &opts,
+            p.policy_input_noise,
+            Some(&ck(&format!("policy-{r}"))),
+        )?;
         policy = next;
         clock.lap("final policy fit");
         so_far.rounds.push(Round {

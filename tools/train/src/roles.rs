@@ -190,14 +190,14 @@ impl PolicyNet {
 }
 
 /// Trains (or trains on) the policy on every episode of the corpus.
-/// `opts.1`: the input noise (see `Preset::policy_input_noise`), training batches only.
+/// `noise`: the input noise of the training batches (see `Preset::policy_input_noise`).
 pub fn train_policy(
     c: &Corpus,
     p: &PolicyNet,
-    opts: (FitOptions, f32),
+    opts: &FitOptions,
+    noise: f32,
     ckpt: Option<&Path>,
 ) -> Result<(Network, PolicyMetrics)> {
-    let (opts, noise) = (&opts.0, opts.1);
     let tail = |e: &Episode| if e.fell { PRE_FALL_DROP } else { 0 };
     let tr = c.samples(&c.train, tail);
     let va = c.samples(&c.val, tail);
