@@ -112,6 +112,32 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     Proc::spawn("gaitd-train", &["evaluate", "--run", &refit_s])
         .wait(Duration::from_secs(120))
         .assert_success();
+    // With more DAgger rounds: numbered on from the run's, its data kept, the estimator
+    // trained on (the normalisation stays the run's).
+    let more = dir.path("more");
+    let more_s = more.display().to_string();
+    Proc::spawn(
+        "gaitd-train",
+        &[
+            "refit", "--run", &out_s, "--out", &more_s, "--preset", "smoke", "--rounds", "1",
+        ],
+    )
+    .wait(Duration::from_secs(300))
+    .assert_success();
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(more.join("report/metrics.json")).unwrap()).unwrap();
+    let (old_data, new_data) = (metrics["data"].as_array().unwrap(), m["data"].as_array().unwrap());
+    assert_eq!(new_data.len(), old_data.len() + 1);
+    assert_eq!(&new_data[..old_data.len()], &old_data[..]);
+    let next = format!("dagger-{}", old_data.len());
+    assert_eq!(new_data[old_data.len()]["source"], next.as_str());
+    assert!(more.join("data").join(&next).join("dataset.toml").exists());
+    let rounds = m["rounds"].as_array().unwrap();
+    assert_eq!(rounds.len(), metrics["rounds"].as_array().unwrap().len() + 2);
+    assert!(!rounds[rounds.len() - 2]["final_fit"].as_bool().unwrap());
+    let dm = gaitd_weights::load(&more.join("weights")).unwrap();
+    assert_eq!(dm.manifest.normalisation, run_weights.manifest.normalisation);
+    assert_ne!(dm.estimator, run_weights.estimator);
     let (wrong, nothing, none) = (
         dir.path("wrong").display().to_string(),
         dir.path("nothing").display().to_string(),

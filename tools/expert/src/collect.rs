@@ -259,6 +259,9 @@ pub struct Manifest {
     pub domain_fields: Vec<String>,
     #[serde(default)]
     pub episode_info: Vec<EpisodeInfo>,
+    /// The first this many episodes are steady (`collect::steady`).
+    #[serde(default)]
+    pub steady_episodes: usize,
 }
 
 impl Manifest {
@@ -495,6 +498,8 @@ pub struct CollectOptions<'a> {
     pub action_noise_std: f64,
     /// Per episode: a learner that drives while the expert labels, or None for the expert.
     pub make_learner: Option<MakeLearner<'a>>,
+    /// The first `steady` episodes are steady (see [`steady`]); the rest as `domain` says.
+    pub steady: usize,
 }
 
 impl Default for CollectOptions<'_> {
@@ -504,8 +509,23 @@ impl Default for CollectOptions<'_> {
             drive: Drive::ActionSpace,
             action_noise_std: 0.0,
             make_learner: None,
+            steady: 0,
         }
     }
+}
+
+/// An episode made steady: the nominal robot on the default ground, no pushes or latency, and
+/// its first gait and speed held to the end (no command changes). The closed-loop checks run
+/// in these conditions; a learner's DAgger episodes need them too, or it is corrected only in
+/// the few seconds before the randomised episodes' falls.
+pub fn steady(spec: &mut EpisodeSpec) {
+    let nominal = EpisodeSpec::flat(spec.gait, spec.speed, 0.0);
+    spec.segments.clear();
+    spec.pushes.clear();
+    spec.ground_friction = nominal.ground_friction;
+    spec.payload_kg = nominal.payload_kg;
+    spec.latency_s = nominal.latency_s;
+    spec.model = nominal.model;
 }
 
 /// The expert drives every episode (default randomisation, no action noise). Runs the
@@ -582,9 +602,12 @@ pub fn collect_opts(
     expert.validate()?;
     opts.domain.validate()?;
     let mut specs = episode_specs_in(size, seed, expert, &opts.domain);
-    for s in &mut specs {
+    for (i, s) in specs.iter_mut().enumerate() {
         s.action_noise_std = opts.action_noise_std;
         s.drive = opts.drive;
+        if i < opts.steady {
+            steady(s);
+        }
     }
     // A bad range shows here, naming the field, before anything is written.
     for s in &specs {
@@ -671,6 +694,7 @@ pub fn collect_opts(
         domain_ranges: Some(opts.domain),
         domain_fields: DOMAIN_FIELDS.iter().map(|s| s.to_string()).collect(),
         episode_info: episode_info.into_iter().flatten().collect(),
+        steady_episodes: opts.steady.min(size.episodes),
     };
     let text = toml::to_string(&manifest).map_err(|e| e.to_string())?;
     write_atomic(&manifest_path, text.as_bytes())?;
@@ -682,4 +706,34 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, String> {
     let p: PathBuf = dir.join("dataset.toml");
     let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
     toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_steady_episode_keeps_its_first_command_on_the_nominal_robot() {
+        let size = CollectSize {
+            episodes: 8,
+            episode_s: 14.0,
+            episodes_per_shard: 8,
+            segment_s: 2.0,
+        };
+        let specs = episode_specs(&size, 9, &ExpertConfig::default());
+        let nominal = EpisodeSpec::flat(specs[0].gait, 0.0, 0.0).domain();
+        // The randomised episodes differ from the nominal robot and change command; made
+        // steady, only their own first gait and speed (and their seed) are left.
+        assert!(specs
+            .iter()
+            .all(|s| !s.segments.is_empty() && s.domain() != nominal));
+        assert!(specs.iter().any(|s| !s.pushes.is_empty()));
+        for mut s in specs {
+            let (gait, speed, seed, ramp) = (s.gait, s.speed, s.seed, s.ramp_s);
+            steady(&mut s);
+            assert!(s.segments.is_empty() && s.pushes.is_empty());
+            assert_eq!(s.domain(), nominal);
+            assert_eq!((s.gait, s.speed, s.seed, s.ramp_s), (gait, speed, seed, ramp));
+        }
+    }
 }

@@ -7,7 +7,7 @@
 use gaitd_expert::episode::{run_episode_driven, EpisodeResult, EpisodeSpec, Learner, Tick};
 use gaitd_expert::gait::Gait;
 use gaitd_planner::{Model, PlannerConfig, Workspace};
-use gaitd_weights::obs::{ACTION_DIM, NUM_JOINTS};
+use gaitd_weights::obs::{slot, ACTION_DIM, NUM_JOINTS};
 use gaitd_weights::Dreamer;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -50,6 +50,8 @@ pub struct Clone {
     last_action: [f32; ACTION_DIM],
     /// Share of the expert's action in the executed one (DAgger's β; 0: the clone alone).
     beta: f32,
+    /// The estimator's body velocity in the last frame.
+    estimate: [f32; 3],
 }
 
 impl Clone {
@@ -72,7 +74,13 @@ impl Clone {
             action: [0.0; ACTION_DIM],
             last_action: [0.0; ACTION_DIM],
             beta: 0.0,
+            estimate: [0.0; 3],
         }
+    }
+
+    /// The estimator's body-frame linear velocity in the last frame the clone acted on, m/s.
+    pub fn estimate(&self) -> [f32; 3] {
+        self.estimate
     }
 }
 
@@ -84,6 +92,7 @@ impl Learner for Clone {
         self.action = prev;
         let mut f = frames::build(&raw_tick(k, &self.action, &self.last_action), &self.q_nominal);
         self.model.push_observation(&mut self.ws, &mut f);
+        self.estimate.copy_from_slice(&f[slot::BASE_LIN_VEL]);
         let own = self.model.policy_action(&mut self.ws);
         let b = self.beta;
         std::array::from_fn(|j| ((1.0 - b) * own[j] + b * k.action[j] as f32) as f64)

@@ -71,7 +71,8 @@ pub fn manifest(p: &Preset, c: &Corpus, m: &Metrics) -> gaitd_weights::Manifest 
         seed: Some(p.seed),
         episodes: Some(m.data.iter().map(|d| d.episodes as u64).sum()),
         ticks: Some(m.data.iter().map(|d| d.ticks as u64).sum()),
-        dagger_rounds: Some(p.dagger_rounds as u32),
+        // Counted, not the preset's: a refit may have added rounds.
+        dagger_rounds: Some(m.rounds.iter().filter(|r| r.round > 0 && !r.final_fit).count() as u32),
         notes: Some(format!(
             "expert: gait-conditioned convex MPC; value: Monte-Carlo returns per term, falls terminal{}",
             m.refit_of

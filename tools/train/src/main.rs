@@ -54,6 +54,11 @@ enum Cmd {
         /// Its seed, hold-out share, hidden sizes, horizon and γ must be the run's.
         #[arg(long, default_value = "full")]
         preset: String,
+        /// DAgger rounds more before those stages, numbered on from the run's last (the
+        /// estimator and the policy train on from the run's).
+        /// The run's expert (its data manifest's configuration) labels them.
+        #[arg(long, default_value_t = 0)]
+        rounds: usize,
     },
     /// The cloned policy in closed loop through the real processes (`gaitd --mode policy`
     /// beside `gaitd-sim --lockstep`): the named gaits at each speed and random gait vectors.
@@ -173,7 +178,12 @@ fn main() -> ExitCode {
                 ExitCode::from(2)
             }
         },
-        Cmd::Refit { run, out, preset } => {
+        Cmd::Refit {
+            run,
+            out,
+            preset,
+            rounds,
+        } => {
             let p = match Preset::load(&preset) {
                 Ok(p) => p,
                 Err(e) => {
@@ -181,7 +191,7 @@ fn main() -> ExitCode {
                     return ExitCode::from(2);
                 }
             };
-            finished(&out, pipeline::refit(&run, &out, &p))
+            finished(&out, pipeline::refit(&run, &out, &p, rounds))
         }
         Cmd::Evaluate { run, weights } => match evaluate(&run, weights) {
             Ok(()) => ExitCode::SUCCESS,

@@ -37,6 +37,13 @@ pub struct Preset {
     /// The expert's share of the executed action in the first round (halved each round).
     pub dagger_beta: f32,
     pub dagger_episodes: usize,
+    /// How many of each round's episodes are steady (`gaitd_expert::collect::steady`: nominal
+    /// robot and ground, one gait and speed held), the closed-loop checks' conditions.
+    #[serde(default)]
+    pub dagger_steady_episodes: usize,
+    /// The first round with steady episodes (earlier rounds have none).
+    #[serde(default)]
+    pub dagger_steady_from: usize,
     pub dagger_episode_s: f64,
     pub policy_epochs: usize,
     pub dagger_epochs: usize,
@@ -131,9 +138,15 @@ impl Preset {
             episode_s: 14.0,
             segment_s: 4.0,
             expert_noise: 0.3,
-            dagger_rounds: 8,
+            // Measured (results/experiments/steady-rounds/), through the real processes: round 8
+            // kept 12 of 14 named cells and 65 of 100 random gaits up; 4 rounds more with half
+            // the episodes steady 13 and 77 (without them 12 and 72); 8 more 14 and 85. The
+            // committed run's first 8 rounds predate steady episodes; from round 1: not measured.
+            dagger_rounds: 16,
             dagger_beta: 0.5,
             dagger_episodes: 24,
+            dagger_steady_episodes: 12,
+            dagger_steady_from: 9,
             dagger_episode_s: 10.0,
             policy_epochs: 10,
             dagger_epochs: 4,
@@ -164,6 +177,8 @@ impl Preset {
                 episode_s: 16.0,
                 dagger_rounds: 1,
                 dagger_episodes: 12,
+                dagger_steady_episodes: 6,
+                dagger_steady_from: 0,
                 policy_epochs: 6,
                 dagger_epochs: 3,
                 final_policy_epochs: 0,
@@ -180,6 +195,8 @@ impl Preset {
                 segment_s: 0.5,
                 dagger_rounds: 1,
                 dagger_episodes: 2,
+                dagger_steady_episodes: 1,
+                dagger_steady_from: 0,
                 dagger_episode_s: 1.0,
                 policy_epochs: 1,
                 dagger_epochs: 1,
@@ -249,6 +266,9 @@ pub struct Metrics {
     /// fitted on again.
     #[serde(default)]
     pub refit_of: Option<String>,
+    /// How many of the rounds refits added (`refit --rounds`), over every refit in the chain.
+    #[serde(default)]
+    pub rounds_added: usize,
 }
 
 struct Clock {
@@ -358,7 +378,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     gaitd_expert::collect::collect_with(&dir, &size, p.seed, expert, &|_| None, p.expert_noise)
         .map_err(anyhow::Error::msg)?;
     let mut episodes = dataset::load(&dir, 0, &q_nominal, clip)?;
-    let mut data = vec![summary("expert", &episodes)];
+    let data = vec![summary("expert", &episodes)];
     clock.lap("collect expert data");
 
     // 2. The estimator on the expert's data, then every frame completed with its estimate.
@@ -366,13 +386,13 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     let corpus = Corpus::new(std::mem::take(&mut episodes), train, val);
     let ck = |n: &str| out.join("checkpoints").join(format!("{n}.safetensors"));
     let mut estimator_state = roles::EstimatorNet::new(&p.hidden)?;
-    let (mut estimator_net, estimator_fit) = roles::train_estimator(
+    let (estimator_net, estimator_fit) = roles::train_estimator(
         &corpus,
         &mut estimator_state,
         &fit_opts(p, p.model_epochs, 1e-3, p.seed + 50),
         Some(&ck("estimator")),
     )?;
-    let mut estimator = Estimator::new(&estimator_net, &normalisation(&corpus), Kernel::best())?;
+    let estimator = Estimator::new(&estimator_net, &normalisation(&corpus), Kernel::best())?;
     let before = (corpus.mean, corpus.std);
     let Corpus {
         mut episodes,
@@ -381,7 +401,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         ..
     } = corpus;
     fill_estimates(&estimator, &mut episodes);
-    let mut corpus = Corpus::new(episodes, train, val);
+    let corpus = Corpus::new(episodes, train, val);
     // Only the estimate's own statistics may change: the estimator read the others.
     let others_same = (0..OBS_DIM)
         .filter(|j| !slot::BASE_LIN_VEL.contains(j))
@@ -402,7 +422,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
 
     // 3. Behaviour cloning.
     let policy_net = roles::PolicyNet::new(&p.hidden)?;
-    let (mut policy, pm) = roles::train_policy(
+    let (policy, pm) = roles::train_policy(
         &corpus,
         &policy_net,
         &policy_opts(p, p.policy_epochs, 1e-3, p.seed),
@@ -411,7 +431,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     )?;
     clock.lap("behaviour cloning");
     let check = Check::new(p)?;
-    let mut rounds = vec![Round {
+    let rounds = vec![Round {
         round: 0,
         final_fit: false,
         success: check.run(p, &corpus, &policy, &estimator_net, 0)?,
@@ -420,76 +440,111 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     clock.lap("closed-loop check 0");
 
     // 4. DAgger: the clone drives, the expert labels; aggregate and train on.
-    for r in 1..=p.dagger_rounds {
-        let d = clone_dreamer(p, &corpus, &policy, &estimator_net)?;
-        let model = dagger::model(&d)?;
-        let dir = out.join(format!("data/dagger-{r}"));
-        let size = CollectSize {
-            episodes: p.dagger_episodes,
-            episode_s: p.dagger_episode_s,
-            episodes_per_shard: 8,
-            segment_s: p.segment_s,
-        };
-        // β halves each round: the expert's share keeps the robot up long enough to visit the
-        // states the clone drifts into.
-        let beta = p.dagger_beta * 0.5f32.powi(r as i32 - 1);
-        let make = |_: usize| -> Option<Box<dyn gaitd_expert::episode::Learner>> {
-            Some(Box::new(dagger::Clone::mixed(model.clone(), &d, beta)))
-        };
-        gaitd_expert::collect::collect_with(&dir, &size, p.seed + r as u64, expert, &make, 0.0)
-            .map_err(anyhow::Error::msg)?;
-        let new = dataset::load(&dir, r, &q_nominal, clip)?;
-        data.push(summary(&format!("dagger-{r}"), &new));
-        corpus = corpus.extend(new, p.holdout, targets::split_seed(p.seed, r));
-        clock.lap(&format!("dagger {r} rollouts"));
-        // The estimator trains on the clone's states too (it reads frames without its own
-        // slot), then every frame gets its new estimate, so the policy trains on what it
-        // will be given.
-        let opts = fit_opts(p, p.dagger_estimator_epochs, 5e-4, p.seed + 50 + r as u64);
-        let (net, _) = roles::train_estimator(&corpus, &mut estimator_state, &opts, Some(&ck("estimator")))?;
-        estimator_net = net;
-        estimator = Estimator::new(&estimator_net, &normalisation(&corpus), Kernel::best())?;
-        fill_estimates(&estimator, &mut corpus.episodes);
-        corpus.renormalise();
-        clock.lap(&format!("dagger {r} estimator"));
-        let opts = policy_opts(p, p.dagger_epochs, 5e-4, p.seed + r as u64);
-        let (next, pm) = roles::train_policy(
-            &corpus,
-            &policy_net,
-            &opts,
-            p.policy_input_noise,
-            Some(&ck(&format!("policy-{r}"))),
-        )?;
-        policy = next;
-        clock.lap(&format!("dagger {r} training"));
-        rounds.push(Round {
-            round: r,
-            final_fit: false,
-            success: check.run(p, &corpus, &policy, &estimator_net, r)?,
-            policy: pm,
-        });
-        clock.lap(&format!("closed-loop check {r}"));
-    }
-    let so_far = SoFar {
+    let mut l = Learning {
+        corpus,
+        policy_net,
+        policy,
+        estimator_state,
+        estimator_net,
         data,
         rounds,
+    };
+    for r in 1..=p.dagger_rounds {
+        dagger_round(out, p, expert, r, &mut l, &check, &mut clock)?;
+    }
+    let so_far = SoFar {
         estimator: estimator_fit,
         stages: Vec::new(),
         seconds: 0.0,
         refit_of: None,
+        rounds_added: 0,
     };
-    finish(
-        out,
-        p,
-        &corpus,
-        &policy_net,
-        policy,
-        estimator_net,
-        so_far,
-        &check,
-        clock,
-        t0,
-    )
+    finish(out, p, l, so_far, &check, clock, t0)
+}
+
+/// What the DAgger rounds carry from one round to the next.
+struct Learning {
+    corpus: Corpus,
+    policy_net: roles::PolicyNet,
+    policy: Network,
+    estimator_state: roles::EstimatorNet,
+    estimator_net: Network,
+    data: Vec<DataSummary>,
+    rounds: Vec<Round>,
+}
+
+/// DAgger round `r`: the clone drives (the expert's share β halving each round), the expert
+/// labels; the episodes join the corpus, the estimator and then the policy train on, and the
+/// check runs.
+fn dagger_round(
+    out: &Path,
+    p: &Preset,
+    expert: &ExpertConfig,
+    r: usize,
+    l: &mut Learning,
+    check: &Check,
+    clock: &mut Clock,
+) -> Result<()> {
+    let space = gaitd_expert::action_space::ActionSpace::default();
+    let q_nominal: [f32; NUM_JOINTS] = space.q_nominal.map(|v| v as f32);
+    let ck = |n: &str| out.join("checkpoints").join(format!("{n}.safetensors"));
+    let d = clone_dreamer(p, &l.corpus, &l.policy, &l.estimator_net)?;
+    let model = dagger::model(&d)?;
+    let dir = out.join(format!("data/dagger-{r}"));
+    let size = CollectSize {
+        episodes: p.dagger_episodes,
+        episode_s: p.dagger_episode_s,
+        episodes_per_shard: 8,
+        segment_s: p.segment_s,
+    };
+    // β halves each round: the expert's share keeps the robot up long enough to visit the
+    // states the clone drifts into.
+    let beta = p.dagger_beta * 0.5f32.powi(r as i32 - 1);
+    let make = |_: usize| -> Option<Box<dyn gaitd_expert::episode::Learner>> {
+        Some(Box::new(dagger::Clone::mixed(model.clone(), &d, beta)))
+    };
+    let opts = gaitd_expert::collect::CollectOptions {
+        make_learner: Some(&make),
+        steady: if r >= p.dagger_steady_from {
+            p.dagger_steady_episodes
+        } else {
+            0
+        },
+        ..Default::default()
+    };
+    gaitd_expert::collect::collect_opts(&dir, &size, p.seed + r as u64, expert, &opts)
+        .map_err(anyhow::Error::msg)?;
+    let new = dataset::load(&dir, r, &q_nominal, space.clip as f32)?;
+    l.data.push(summary(&format!("dagger-{r}"), &new));
+    l.corpus.extend(new, p.holdout, targets::split_seed(p.seed, r));
+    clock.lap(&format!("dagger {r} rollouts"));
+    // The estimator trains on the clone's states too (it reads frames without its own slot),
+    // then every frame gets its new estimate, so the policy trains on what it will be given.
+    let opts = fit_opts(p, p.dagger_estimator_epochs, 5e-4, p.seed + 50 + r as u64);
+    let (net, _) = roles::train_estimator(&l.corpus, &mut l.estimator_state, &opts, Some(&ck("estimator")))?;
+    l.estimator_net = net;
+    let estimator = Estimator::new(&l.estimator_net, &normalisation(&l.corpus), Kernel::best())?;
+    fill_estimates(&estimator, &mut l.corpus.episodes);
+    l.corpus.renormalise();
+    clock.lap(&format!("dagger {r} estimator"));
+    let opts = policy_opts(p, p.dagger_epochs, 5e-4, p.seed + r as u64);
+    let (next, pm) = roles::train_policy(
+        &l.corpus,
+        &l.policy_net,
+        &opts,
+        p.policy_input_noise,
+        Some(&ck(&format!("policy-{r}"))),
+    )?;
+    l.policy = next;
+    clock.lap(&format!("dagger {r} training"));
+    l.rounds.push(Round {
+        round: r,
+        final_fit: false,
+        success: check.run(p, &l.corpus, &l.policy, &l.estimator_net, r)?,
+        policy: pm,
+    });
+    clock.lap(&format!("closed-loop check {r}"));
+    Ok(())
 }
 
 /// The closed-loop check of the clone after each round: its episodes and the expert's
@@ -543,38 +598,43 @@ impl Check {
 
 /// What the stages before `finish` measured (from this run, or from the run `refit` fits on).
 struct SoFar {
-    data: Vec<DataSummary>,
-    rounds: Vec<Round>,
     estimator: TermMetrics,
     stages: Vec<Stage>,
     seconds: f64,
     refit_of: Option<String>,
+    rounds_added: usize,
 }
 
 /// The stages after the DAgger rounds, shared by `run` and `refit`: the policy's final fit on
 /// the aggregate, the planner's models on everything, export and report.
-#[allow(clippy::too_many_arguments)]
 fn finish(
     out: &Path,
     p: &Preset,
-    corpus: &Corpus,
-    policy_net: &roles::PolicyNet,
-    mut policy: Network,
-    estimator_net: Network,
+    l: Learning,
     mut so_far: SoFar,
     check: &Check,
     mut clock: Clock,
     t0: Instant,
 ) -> Result<Metrics> {
+    let Learning {
+        corpus,
+        policy_net,
+        mut policy,
+        estimator_net,
+        data,
+        mut rounds,
+        ..
+    } = l;
+    let corpus = &corpus;
     let ck = |n: &str| out.join("checkpoints").join(format!("{n}.safetensors"));
     // 5. The policy on the whole aggregate once more: every round so far trained a few epochs
     // on a growing set, so the last round's data was seen least.
     if p.final_policy_epochs > 0 {
-        let r = so_far.rounds.len();
+        let r = rounds.len();
         let (net, lr) = if p.final_policy_fresh {
             (&roles::PolicyNet::new(&p.hidden)?, 1e-3)
         } else {
-            (policy_net, 5e-4)
+            (&policy_net, 5e-4)
         };
         let opts = policy_opts(p, p.final_policy_epochs, lr, p.seed + 500);
         let (next, pm) = roles::train_policy(
@@ -586,7 +646,7 @@ fn finish(
         )?;
         policy = next;
         clock.lap("final policy fit");
-        so_far.rounds.push(Round {
+        rounds.push(Round {
             round: r,
             final_fit: true,
             success: check.run(p, corpus, &policy, &estimator_net, r)?,
@@ -618,10 +678,10 @@ fn finish(
     let mut metrics = Metrics {
         preset: p.clone(),
         cpu: crate::report::cpu(),
-        data: so_far.data,
+        data,
         reward_scales: scales,
         fall_reward,
-        rounds: so_far.rounds,
+        rounds,
         dynamics: dm,
         reward: rm,
         value: vm,
@@ -631,6 +691,7 @@ fn finish(
         stages: Vec::new(),
         total_s: 0.0,
         refit_of: so_far.refit_of,
+        rounds_added: so_far.rounds_added,
     };
     let weights = out.join("weights");
     crate::export::write(
@@ -652,8 +713,10 @@ fn finish(
 /// planner's models, export, report) again, with preset `p`, on the data and the networks of
 /// the finished run in `run`, into a new directory `out` (written whole or not at all). The
 /// run's episodes get its final estimator's estimates and its normalisation, as its last round
-/// left them, so the models fit on what the run's own last stages saw.
-pub fn refit(run: &Path, out: &Path, p: &Preset) -> Result<Metrics> {
+/// left them, so the models fit on what the run's own last stages saw. With `more_rounds`,
+/// that many DAgger rounds come first, numbered on from the run's, the estimator and policy
+/// training on from the run's checkpoints and the run's expert labelling.
+pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<Metrics> {
     let (t0, clock) = Clock::start(out, "refit")?;
     let old: Metrics = serde_json::from_str(
         &std::fs::read_to_string(run.join("report/metrics.json"))
@@ -720,32 +783,51 @@ pub fn refit(run: &Path, out: &Path, p: &Preset) -> Result<Metrics> {
     policy_net
         .load(&ckpt)
         .with_context(|| format!("{}", ckpt.display()))?;
-    // The check (the expert's episodes first) only runs after a final policy fit.
-    let check = if p.final_policy_epochs > 0 {
+    // The check (the expert's episodes first) runs after each new round and a final fit.
+    let check = if p.final_policy_epochs > 0 || more_rounds > 0 {
         Check::new(p)?
     } else {
         Check::none()
     };
-    let so_far = SoFar {
+    let estimator_state = if more_rounds > 0 {
+        let ckpt = run.join("checkpoints/estimator.safetensors");
+        roles::EstimatorNet::resume(&p.hidden, &ckpt, &corpus)
+            .with_context(|| format!("{}", ckpt.display()))?
+    } else {
+        roles::EstimatorNet::new(&p.hidden)?
+    };
+    let mut l = Learning {
+        corpus,
+        policy_net,
+        policy: weights.policy.clone(),
+        estimator_state,
+        estimator_net: weights.estimator.clone(),
         data: old.data,
         rounds: old.rounds,
+    };
+    // The new rounds' labels come from the run's own expert.
+    let expert = gaitd_expert::collect::read_manifest(&run.join("data/expert"))
+        .map_err(anyhow::Error::msg)?
+        .expert;
+    let (mut clock, first) = (clock, l.data.len());
+    for r in first..first + more_rounds {
+        dagger_round(&partial, p, &expert, r, &mut l, &check, &mut clock)?;
+    }
+    let so_far = SoFar {
         estimator: old.estimator,
         stages: old.stages,
         seconds: old.total_s,
-        refit_of: run.file_name().map(|n| n.to_string_lossy().into_owned()),
+        // A refit of a refit names the whole chain.
+        refit_of: run.file_name().map(|n| {
+            let n = n.to_string_lossy();
+            match &old.refit_of {
+                Some(before) => format!("{before} → {n}"),
+                None => n.into_owned(),
+            }
+        }),
+        rounds_added: old.rounds_added + more_rounds,
     };
-    let m = finish(
-        &partial,
-        p,
-        &corpus,
-        &policy_net,
-        weights.policy.clone(),
-        weights.estimator.clone(),
-        so_far,
-        &check,
-        clock,
-        t0,
-    )?;
+    let m = finish(&partial, p, l, so_far, &check, clock, t0)?;
     std::fs::rename(&partial, out).with_context(|| format!("{} → {}", partial.display(), out.display()))?;
     Ok(m)
 }

@@ -43,7 +43,17 @@ pub fn markdown(m: &Metrics) -> String {
     if let Some(run) = &m.refit_of {
         let _ = writeln!(
             s,
-            "Refit (`gaitd-train refit`) of run `{run}`: its data, DAgger rounds and estimator; the final policy fit and the dynamics, reward and value are this preset's. The stages below are the run's, then the refit's.\n"
+            "Refit (`gaitd-train refit`) of run `{run}`: its data, DAgger rounds and estimator{added}; the final policy fit and the dynamics, reward and value are this preset's. The stages below are the run's, then the refit's.\n",
+            added = if m.rounds_added > 0 {
+                let last = m.rounds.iter().filter(|r| !r.final_fit).count().saturating_sub(1);
+                format!(
+                    ", then {} DAgger rounds more ({}–{last}, `--rounds`, training on from them)",
+                    m.rounds_added,
+                    (last + 1).saturating_sub(m.rounds_added)
+                )
+            } else {
+                String::new()
+            }
         );
     }
     s.push_str("## Data\n\n| source | episodes | ticks | falls |\n|---|---|---|---|\n");

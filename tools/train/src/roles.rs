@@ -87,7 +87,7 @@ impl Corpus {
 
     /// Adds episodes (a DAgger round), normalised with the existing statistics so the
     /// policy's inputs keep their meaning; a share `holdout` of them is held out.
-    pub fn extend(mut self, new: Vec<Episode>, holdout: f64, seed: u64) -> Corpus {
+    pub fn extend(&mut self, new: Vec<Episode>, holdout: f64, seed: u64) {
         let base = self.episodes.len();
         let (tr, va) = crate::targets::split(new.len(), holdout, seed);
         self.train.extend(tr.into_iter().map(|i| base + i));
@@ -102,7 +102,6 @@ impl Corpus {
             );
             self.episodes.push(e);
         }
-        self
     }
 
     /// Normalises every frame again with the existing statistics (after the estimates in the
@@ -526,6 +525,25 @@ impl EstimatorNet {
             net: new_net(&hidden_sizes(HISTORY * OBS_DIM, hidden, 3))?,
             stats: None,
         })
+    }
+
+    /// A finished run's estimator to train on: its checkpoint, and the velocity statistics
+    /// its first fit took (the expert's training episodes, source 0, of `c`).
+    pub fn resume(hidden: &[usize], checkpoint: &Path, c: &Corpus) -> Result<EstimatorNet> {
+        let mut est = EstimatorNet::new(hidden)?;
+        est.net.0.load(checkpoint)?;
+        let expert: Vec<usize> = c
+            .train
+            .iter()
+            .copied()
+            .filter(|&e| c.episodes[e].source == 0)
+            .collect();
+        let tr = c.samples(&expert, |_| 0);
+        est.stats = Some(crate::targets::moments(
+            tr.iter().map(|&(e, t)| c.episodes[e].vel_body[t]),
+            1e-9,
+        ));
+        Ok(est)
     }
 }
 

@@ -112,6 +112,9 @@ struct CollectArgs {
     /// Send the expert's torques instead of driving through the action space (the old data).
     #[arg(long)]
     torque: bool,
+    /// The first N episodes steady: nominal robot and ground, no pushes, one gait and speed.
+    #[arg(long, default_value_t = 0)]
+    steady: usize,
 }
 
 fn load_config(path: &Option<PathBuf>) -> anyhow::Result<ExpertConfig> {
@@ -235,6 +238,7 @@ fn collect(a: &CollectArgs) -> anyhow::Result<()> {
         },
         action_noise_std: a.action_noise,
         make_learner: None,
+        steady: a.steady,
     };
     let m = gaitd_expert::collect::collect_opts(out, &size, a.seed, &expert, &opts)
         .map_err(anyhow::Error::msg)?;
