@@ -96,13 +96,18 @@ impl Preset {
     }
 
     fn validate(&self) -> Result<()> {
-        let checks: [(&str, bool, &str); 8] = [
+        let checks: [(&str, bool, &str); 9] = [
             (
                 "hidden",
                 !self.hidden.is_empty() && !self.hidden.contains(&0),
                 "non-empty, every size > 0",
             ),
             ("batch", self.batch > 0, "> 0"),
+            (
+                "dagger_steady_episodes",
+                self.dagger_steady_episodes <= self.dagger_episodes,
+                "<= dagger_episodes",
+            ),
             ("patience", self.patience > 0, "> 0"),
             ("horizon", self.horizon > 0, "> 0"),
             ("holdout", self.holdout > 0.0 && self.holdout < 1.0, "in (0, 1)"),
@@ -894,6 +899,16 @@ mod tests {
         std::fs::write(&file, toml::to_string(&bad).unwrap()).unwrap();
         let e = format!("{:#}", Preset::load(file.to_str().unwrap()).unwrap_err());
         assert!(e.contains("preset field holdout must be in (0, 1)"), "{e}");
+        let bad = Preset {
+            dagger_steady_episodes: full.dagger_episodes + 1,
+            ..full.clone()
+        };
+        std::fs::write(&file, toml::to_string(&bad).unwrap()).unwrap();
+        let e = format!("{:#}", Preset::load(file.to_str().unwrap()).unwrap_err());
+        assert!(
+            e.contains("preset field dagger_steady_episodes must be <= dagger_episodes"),
+            "{e}"
+        );
         // A misspelt field is an error, not a default.
         let text = toml::to_string(&full)
             .unwrap()
