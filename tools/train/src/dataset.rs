@@ -87,24 +87,31 @@ fn arr<const N: usize>(v: &[f32], t: usize) -> [f32; N] {
     a
 }
 
-/// Every episode of the dataset in `dir`, frames built with `q_nominal`; `source` tags them.
-pub fn load(dir: &Path, source: usize, q_nominal: &[f32; NUM_JOINTS], clip: f32) -> Result<Vec<Episode>> {
-    load_with(dir, source, q_nominal, clip, false)
+/// Every episode of the dataset in `dir`, frames built with its manifest's nominal pose and
+/// actions clipped at its clip; `source` tags them.
+pub fn load(dir: &Path, source: usize) -> Result<Vec<Episode>> {
+    load_with(dir, source, false)
 }
 
 /// As [`load`], keeping each tick's raw signals beside its frame (tests, replay).
-pub fn load_raw(dir: &Path, q_nominal: &[f32; NUM_JOINTS], clip: f32) -> Result<Vec<Episode>> {
-    load_with(dir, 0, q_nominal, clip, true)
+pub fn load_raw(dir: &Path) -> Result<Vec<Episode>> {
+    load_with(dir, 0, true)
 }
 
-fn load_with(
-    dir: &Path,
-    source: usize,
-    q_nominal: &[f32; NUM_JOINTS],
-    clip: f32,
-    keep_raw: bool,
-) -> Result<Vec<Episode>> {
+fn load_with(dir: &Path, source: usize, keep_raw: bool) -> Result<Vec<Episode>> {
     let manifest = gaitd_expert::collect::read_manifest(dir).map_err(anyhow::Error::msg)?;
+    // The exported weights carry the default action space (`export`), so the frames must too.
+    let space = gaitd_expert::action_space::ActionSpace::default();
+    if manifest.action_space != space {
+        bail!(
+            "{}: the dataset's action space {:?} is not the one gaitd-train builds frames and exports weights for ({:?})",
+            dir.display(),
+            manifest.action_space,
+            space
+        );
+    }
+    let q_nominal: [f32; NUM_JOINTS] = space.q_nominal.map(|v| v as f32);
+    let (q_nominal, clip) = (&q_nominal, space.clip as f32);
     let mut out = Vec::new();
     for info in &manifest.shards {
         let path = dir.join(&info.file);

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use gaitd_planner::{Model, PlannerConfig};
-use gaitd_weights::obs::{slot, ACTION_DIM, NUM_JOINTS};
+use gaitd_weights::obs::{slot, ACTION_DIM};
 use gaitd_weights::Dreamer;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -104,8 +104,6 @@ pub fn by_source(run: &Path, weights: &Path) -> Result<Vec<SourceError>> {
     };
     let weights: Dreamer =
         gaitd_weights::load(weights).map_err(|e| anyhow::anyhow!("weights {}: {e}", weights.display()))?;
-    let space = gaitd_expert::action_space::ActionSpace::default();
-    let q_nominal: [f32; NUM_JOINTS] = space.q_nominal.map(|v| v as f32);
     let model = Model::new(&weights, PlannerConfig::realtime())?;
     let mut out = Vec::new();
     let mut all = Sums::default();
@@ -121,7 +119,7 @@ pub fn by_source(run: &Path, weights: &Path) -> Result<Vec<SourceError>> {
             }
             break;
         }
-        let episodes = dataset::load(&dir, r, &q_nominal, space.clip as f32)?;
+        let episodes = dataset::load(&dir, r)?;
         let (_, val) = crate::targets::split(episodes.len(), holdout, crate::targets::split_seed(seed, r));
         let s = val
             .par_iter()

@@ -9,7 +9,6 @@ use gaitd_expert::collect::CollectSize;
 use gaitd_expert::ExpertConfig;
 use gaitd_mlp::Kernel;
 use gaitd_planner::Estimator;
-use gaitd_weights::obs::NUM_JOINTS;
 use gaitd_weights::obs::{slot, OBS_DIM};
 use gaitd_weights::{Dreamer, Network, Normalisation};
 use rayon::prelude::*;
@@ -368,9 +367,6 @@ impl Clock {
 pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     let (t0, mut clock) = Clock::start(out, "training run")?;
     std::fs::create_dir_all(out.join("checkpoints")).with_context(|| format!("{}", out.display()))?;
-    let space = gaitd_expert::action_space::ActionSpace::default();
-    let q_nominal: [f32; NUM_JOINTS] = space.q_nominal.map(|v| v as f32);
-    let clip = space.clip as f32;
 
     // 1. Expert-driven data.
     let size = CollectSize {
@@ -382,7 +378,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
     let dir = out.join("data/expert");
     gaitd_expert::collect::collect_with(&dir, &size, p.seed, expert, &|_| None, p.expert_noise)
         .map_err(anyhow::Error::msg)?;
-    let mut episodes = dataset::load(&dir, 0, &q_nominal, clip)?;
+    let mut episodes = dataset::load(&dir, 0)?;
     let data = vec![summary("expert", &episodes)];
     clock.lap("collect expert data");
 
@@ -490,8 +486,6 @@ fn dagger_round(
     check: &Check,
     clock: &mut Clock,
 ) -> Result<()> {
-    let space = gaitd_expert::action_space::ActionSpace::default();
-    let q_nominal: [f32; NUM_JOINTS] = space.q_nominal.map(|v| v as f32);
     let ck = |n: &str| out.join("checkpoints").join(format!("{n}.safetensors"));
     let d = clone_dreamer(p, &l.corpus, &l.policy, &l.estimator_net)?;
     let model = dagger::model(&d)?;
@@ -519,7 +513,7 @@ fn dagger_round(
     };
     gaitd_expert::collect::collect_opts(&dir, &size, p.seed + r as u64, expert, &opts)
         .map_err(anyhow::Error::msg)?;
-    let new = dataset::load(&dir, r, &q_nominal, space.clip as f32)?;
+    let new = dataset::load(&dir, r)?;
     l.data.push(summary(&format!("dagger-{r}"), &new));
     l.corpus.extend(new, p.holdout, targets::split_seed(p.seed, r));
     clock.lap(&format!("dagger {r} rollouts"));
@@ -722,7 +716,7 @@ fn finish(
 /// that many DAgger rounds come first, numbered on from the run's, the estimator and policy
 /// training on from the run's checkpoints and the run's expert labelling.
 pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<Metrics> {
-    let (t0, clock) = Clock::start(out, "refit")?;
+    let (t0, mut clock) = Clock::start(out, "refit")?;
     let old: Metrics = serde_json::from_str(
         &std::fs::read_to_string(run.join("report/metrics.json"))
             .with_context(|| format!("{}: not a finished training run", run.display()))?,
@@ -739,18 +733,11 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
     }
     let weights = gaitd_weights::load(&run.join("weights"))
         .map_err(|e| anyhow::anyhow!("{}/weights: {e}", run.display()))?;
-    let space = gaitd_expert::action_space::ActionSpace::default();
-    let q_nominal: [f32; NUM_JOINTS] = space.q_nominal.map(|v| v as f32);
     let norm = weights.manifest.normalisation.clone();
     let estimator = Estimator::new(&weights.estimator, &norm, Kernel::best())?;
     let (mut episodes, mut train, mut val) = (Vec::new(), Vec::new(), Vec::new());
     for (r, d) in old.data.iter().enumerate() {
-        let mut eps = dataset::load(
-            &run.join("data").join(&d.source),
-            r,
-            &q_nominal,
-            space.clip as f32,
-        )?;
+        let mut eps = dataset::load(&run.join("data").join(&d.source), r)?;
         if eps.len() != d.episodes {
             bail!(
                 "{}: {} episodes, the run's report says {}",
@@ -804,9 +791,9 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
     let mut l = Learning {
         corpus,
         policy_net,
-        policy: weights.policy.clone(),
+        policy: weights.policy,
         estimator_state,
-        estimator_net: weights.estimator.clone(),
+        estimator_net: weights.estimator,
         data: old.data,
         rounds: old.rounds,
     };
@@ -814,7 +801,7 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
     let expert = gaitd_expert::collect::read_manifest(&run.join("data/expert"))
         .map_err(anyhow::Error::msg)?
         .expert;
-    let (mut clock, first) = (clock, l.data.len());
+    let first = l.data.len();
     for r in first..first + more_rounds {
         dagger_round(&partial, p, &expert, r, &mut l, &check, &mut clock)?;
     }

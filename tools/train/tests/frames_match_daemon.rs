@@ -21,9 +21,14 @@ fn a_recorded_tick_gives_the_daemons_frame() {
     };
     let noise = 0.3;
     gaitd_expert::collect::collect_with(&dir, &size, 5, &ExpertConfig::default(), &|_| None, noise).unwrap();
-    let space = gaitd_expert::action_space::ActionSpace::default();
-    let qn = space.q_nominal.map(|v| v as f32);
-    let eps = gaitd_train::dataset::load_raw(&dir, &qn, space.clip as f32).unwrap();
+    let eps = gaitd_train::dataset::load_raw(&dir).unwrap();
+    // Frames are built in the dataset's own action space, which must be the one the weights
+    // are exported with: another is refused, naming it.
+    let mut m = gaitd_expert::collect::read_manifest(&dir).unwrap();
+    m.action_space.clip *= 2.0;
+    std::fs::write(dir.join("dataset.toml"), toml::to_string(&m).unwrap()).unwrap();
+    let e = format!("{:#}", gaitd_train::dataset::load(&dir, 0).unwrap_err());
+    assert!(e.contains("the dataset's action space"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
     let e = &eps[0];
     assert!(e.len() > 300, "{} ticks", e.len());
