@@ -144,8 +144,8 @@ impl Preset {
             expert_noise: 0.3,
             // Measured (results/experiments/steady-rounds/), through the real processes: round 8
             // kept 12 of 14 named cells and 65 of 100 random gaits up; 4 rounds more with half
-            // the episodes steady 13 and 77 (without them 12 and 72); 8 more 14 and 85. The
-            // committed run's first 8 rounds predate steady episodes; from round 1: not measured.
+            // the episodes steady 13 and 77 (without them 12 and 72); 8 more 14 and 85. Steady
+            // from round 1: 10 rounds 14 and 71, 14 rounds 13 and 77 (experiments/steady-from-1/).
             dagger_rounds: 16,
             dagger_beta: 0.5,
             dagger_episodes: 24,
@@ -160,8 +160,10 @@ impl Preset {
             final_policy_fresh: false,
             policy_weight_decay: 0.0,
             policy_input_noise: 0.0,
-            dagger_estimator_epochs: 4,
-            model_epochs: 24,
+            // 4 and 24 in the committed chain; 2 and 16 fit `make train` in an hour (one pass:
+            // 50.7 min, tools/train/results/make-train/).
+            dagger_estimator_epochs: 2,
+            model_epochs: 16,
             batch: 512,
             samples_per_epoch: 150_000,
             patience: 3,
