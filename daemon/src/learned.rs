@@ -127,8 +127,12 @@ impl Learned {
             BudgetSource::Fixed => "fixed budget".to_string(),
             BudgetSource::Calibrated(cal) => cal.summary(),
         };
+        let threads = match self.ws.threads() {
+            1 => String::new(),
+            n => format!(", {n} planner threads"),
+        };
         format!(
-            "{} (H {} {}, kernel {}; {how})",
+            "{} (H {} {}, kernel {}{threads}; {how})",
             c.profile,
             c.horizon,
             c.budget(),

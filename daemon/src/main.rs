@@ -68,6 +68,9 @@ struct Cli {
     /// Override the config's planner profile (paper or realtime).
     #[arg(long)]
     profile: Option<String>,
+    /// Override the config's planner.threads (the control thread plus workers).
+    #[arg(long)]
+    planner_threads: Option<usize>,
     /// Time the planner's budget ladder with these weights on this machine (after the
     /// config's real-time set-up: priority, CPU), print every rung and the chosen budget, and
     /// exit. Opens no service.
@@ -88,6 +91,8 @@ fn main() -> ExitCode {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
+    // The planner's worker threads count their heap operations with the loop's.
+    gaitd_planner::on_worker_start(|| gaitd::alloc_count::arm(true));
     let mut cfg = match &cli.config {
         Some(p) => match Config::from_file(p) {
             Ok(c) => c,
@@ -114,6 +119,9 @@ fn main() -> ExitCode {
     }
     if let Some(p) = &cli.profile {
         cfg.planner.profile = Some(p.clone());
+    }
+    if let Some(t) = cli.planner_threads {
+        cfg.planner.threads = Some(t);
     }
     if cfg.planner.kernel.is_none() {
         if let Some(k) = std::env::var(KERNEL_ENV).ok().filter(|k| !k.is_empty()) {

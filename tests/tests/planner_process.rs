@@ -240,6 +240,41 @@ fn the_paper_profile_plans_in_lockstep() {
     assert_eq!(d.summary_value("plan fallbacks"), 0.0, "{}", d.stdout);
 }
 
+#[test]
+fn the_paper_profile_plans_on_two_threads_in_lockstep_without_allocating() {
+    let _serial = gaitd_e2e::exclusive();
+    let dir = Scratch::new("paper2t");
+    let w = weights_in(&dir);
+    let (d, _sim) = lockstep(
+        "paper2t",
+        "stand.toml",
+        "30",
+        &[
+            "--mode",
+            "shadow",
+            "--weights",
+            &w,
+            "--profile",
+            "paper",
+            "--planner-threads",
+            "2",
+        ],
+        40,
+    );
+    d.assert_success();
+    assert!(d.stderr.contains("2 planner threads"), "{}", d.stderr);
+    let plan_line = d
+        .stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("plan "))
+        .unwrap();
+    assert!(plan_line.trim_end().ends_with(" 40"), "{plan_line}");
+    assert_eq!(d.summary_value("plan fallbacks"), 0.0, "{}", d.stdout);
+    // The worker's heap operations count with the loop's.
+    assert_eq!(d.summary_value("allocations in loop"), 0.0, "{}", d.stdout);
+    assert_eq!(d.summary_value("frees in loop"), 0.0, "{}", d.stdout);
+}
+
 /// Rewrites one tensor of a weights directory through `edit`, keeping the manifest's size.
 fn edit_tensor(dir: &Path, name: &str, edit: impl Fn(&mut Vec<f32>, &mut Vec<usize>)) {
     use safetensors::tensor::{Dtype, TensorView};

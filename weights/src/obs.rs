@@ -99,6 +99,17 @@ pub mod slot {
     pub const ACTION: Range<usize> = range(11);
     /// a_{t−2}.
     pub const LAST_ACTION: Range<usize> = range(12);
+
+    /// The physical slots, which the dynamics model predicts (two runs of the frame). The
+    /// planner grounds every other slot from what it knows (command, gait, clock, actions),
+    /// so it reads only these of the model's outputs.
+    pub const PREDICTED: [Range<usize>; 2] = [
+        PROJECTED_GRAVITY.start..BASE_LIN_VEL.end,
+        JOINT_POS.start..JOINT_VEL.end,
+    ];
+    /// How many values `PREDICTED` covers.
+    pub const PREDICTED_LEN: usize =
+        (PREDICTED[0].end - PREDICTED[0].start) + (PREDICTED[1].end - PREDICTED[1].start);
 }
 
 /// FNV-1a 64 over each field's name bytes and size (u32 LE), then `history` (u32 LE).

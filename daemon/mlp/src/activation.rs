@@ -29,12 +29,20 @@ impl Activation {
     }
 }
 
-/// e^x for x ≤ 0 (clamped at −87), relative error below 2e-7: Cody–Waite range reduction to
-/// r ∈ [−ln2/2, ln2/2], a degree-6 polynomial, and 2^n built in the exponent bits.
+/// 1.5 · 2²³: adding it to a float below 2²² in magnitude rounds it to an integer held in the
+/// low mantissa bits, which then shift straight into an exponent (one op instead of a
+/// round, a convert and an add).
+pub(crate) const ROUND_MAGIC: f32 = 12_582_912.0;
+
+/// e^x for x ≤ 0 (clamped at −87), relative error below 5e-7, as `p · scale`: Cody–Waite
+/// range reduction to r ∈ [−ln2/2, ln2/2], a degree-6 polynomial `p`, and `scale` = 2^n
+/// built in the exponent bits. The wide kernels run the same operations in the same order,
+/// so every kernel gives the same bits.
 #[inline(always)]
-fn exp_neg(x: f32) -> f32 {
+fn exp_neg_parts(x: f32) -> (f32, f32) {
     let x = x.clamp(-87.0, 0.0);
-    let n = (x * std::f32::consts::LOG2_E).round_ties_even();
+    let t = x.mul_add(std::f32::consts::LOG2_E, ROUND_MAGIC);
+    let n = t - ROUND_MAGIC;
     let r = n.mul_add(-0.693_145_75, x);
     let r = n.mul_add(-1.428_606_8e-6, r);
     let mut p = 1.987_569_1e-4f32;
@@ -44,18 +52,22 @@ fn exp_neg(x: f32) -> f32 {
     p = p.mul_add(r, 0.166_666_65);
     p = p.mul_add(r, 0.5);
     p = p.mul_add(r * r, r) + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
-    p * scale
+    // n ∈ [−126, 0] sits in t's low bits; shifted by 23 and biased it is 2^n.
+    let scale = f32::from_bits((t.to_bits() << 23).wrapping_add(127 << 23));
+    (p, scale)
 }
 
 #[inline(always)]
+fn exp_neg(x: f32) -> f32 {
+    let (p, scale) = exp_neg_parts(x);
+    p * scale
+}
+
+/// ELU as max(x, 0) + (e^min(x, 0) − 1), the −1 folded into the last multiply.
+#[inline(always)]
 fn elu(x: f32) -> f32 {
-    let e = exp_neg(x) - 1.0;
-    if x > 0.0 {
-        x
-    } else {
-        e
-    }
+    let (p, scale) = exp_neg_parts(x.min(0.0));
+    p.mul_add(scale, -1.0) + x.max(0.0)
 }
 
 #[inline(always)]

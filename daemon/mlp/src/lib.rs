@@ -161,6 +161,8 @@ pub struct Scratch {
     width: usize,
     bufs: [AlignedBuf; 2],
     pack: AlignedBuf,
+    /// A caller's first-layer bias, padded ([`Mlp::forward_with_bias`]).
+    bias: AlignedBuf,
 }
 
 /// The last layer's output inside a [`Scratch`]: `rows` rows of `outputs` values, `stride` apart.
@@ -275,6 +277,7 @@ impl Mlp {
                 AlignedBuf::zeroed(capacity * self.width),
             ],
             pack: AlignedBuf::zeroed(capacity * self.max_k),
+            bias: AlignedBuf::zeroed(self.width),
         }
     }
 
@@ -284,6 +287,47 @@ impl Mlp {
         x: &[f32],
         stride: usize,
         rows: usize,
+        scratch: &'s mut Scratch,
+    ) -> Result<Output<'s>, MlpError> {
+        self.run(x, stride, rows, false, scratch)
+    }
+
+    /// [`Mlp::forward`] with `bias` (one value per output of the first layer) in place of the
+    /// first layer's own: a part of the input that every row shares, multiplied once by the
+    /// caller, enters here. Allocation-free.
+    pub fn forward_with_bias<'s>(
+        &self,
+        x: &[f32],
+        stride: usize,
+        rows: usize,
+        bias: &[f32],
+        scratch: &'s mut Scratch,
+    ) -> Result<Output<'s>, MlpError> {
+        let n = self.layers[0].n;
+        if bias.len() != n {
+            return Err(MlpError::LayerShape {
+                layer: 0,
+                what: "caller's bias",
+                expected: n,
+                found: bias.len(),
+            });
+        }
+        if scratch.bias.len() < self.layers[0].n_pad {
+            return Err(MlpError::ScratchMismatch {
+                expected: self.width,
+                found: scratch.width,
+            });
+        }
+        scratch.bias.as_mut_slice()[..n].copy_from_slice(bias);
+        self.run(x, stride, rows, true, scratch)
+    }
+
+    fn run<'s>(
+        &self,
+        x: &[f32],
+        stride: usize,
+        rows: usize,
+        caller_bias: bool,
         scratch: &'s mut Scratch,
     ) -> Result<Output<'s>, MlpError> {
         if scratch.width != self.width || scratch.pack.len() < scratch.capacity * self.max_k {
@@ -310,10 +354,16 @@ impl Mlp {
         let ld = self.width;
         let [a, b] = &mut scratch.bufs;
         let pack = scratch.pack.as_mut_slice();
+        let given = scratch.bias.as_slice();
         let (mut src, mut dst) = (a.as_mut_slice(), b.as_mut_slice());
         for (i, layer) in self.layers.iter().enumerate() {
             let (input, input_stride): (&[f32], usize) = if i == 0 { (x, stride) } else { (&*src, ld) };
-            if !kernels::run(self.kernel, layer, input, input_stride, rows, dst, ld, pack) {
+            let bias = if caller_bias && i == 0 {
+                given
+            } else {
+                layer.bias.as_slice()
+            };
+            if !kernels::run(self.kernel, layer, bias, input, input_stride, rows, dst, ld, pack) {
                 activate(layer.activation, dst, rows, layer.n, ld);
             }
             std::mem::swap(&mut src, &mut dst);
@@ -325,6 +375,22 @@ impl Mlp {
             outputs: last.n,
             stride: ld,
         })
+    }
+}
+
+/// What the benchmark's roofline needs to split a layer's time: the wide kernels' input
+/// packing on its own (the same routine the kernels run).
+#[doc(hidden)]
+pub mod probe {
+    use crate::Kernel;
+
+    /// Packs `rows` rows of `k` inputs (`ldx` apart) as `kernel` does before its tiles;
+    /// false for kernels that read the rows in place (scalar, glam, avx2) or are unavailable.
+    pub fn pack(kernel: Kernel, x: &[f32], ldx: usize, rows: usize, k: usize, out: &mut [f32]) -> bool {
+        if !kernel.available() || rows == 0 || x.len() < (rows - 1) * ldx + k || out.len() < rows * k {
+            return false;
+        }
+        crate::kernels::pack(kernel, x, ldx, rows, k, out)
     }
 }
 

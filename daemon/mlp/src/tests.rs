@@ -127,26 +127,39 @@ fn every_kernel_matches_the_reference_on_odd_shapes_and_remainders() {
 #[test]
 fn kernels_agree_with_each_other_bit_for_bit_within_rounding() {
     // The wide kernels and glam sum in the same order (k ascending, one FMA per term), so they
-    // agree exactly; the scalar reference differs only by rounding.
-    let net = Net::random(
-        &[82, 256, 128, 70],
-        &[Activation::Elu, Activation::Elu, Activation::Identity],
-        7,
-    );
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(8);
-    let x = uniform(&mut rng, 50 * 82, 1.0);
-    let outs: Vec<(Kernel, Vec<f32>)> = [Kernel::Glam, Kernel::Avx2, Kernel::Avx512]
-        .into_iter()
-        .filter(|k| k.available())
-        .map(|k| {
-            let mlp = Mlp::new(&net.specs(), k).unwrap();
-            let mut s = mlp.scratch(50);
-            let o = mlp.forward(&x, 82, 50, &mut s).unwrap();
-            (k, (0..50).flat_map(|r| o.row(r).to_vec()).collect())
-        })
-        .collect();
-    for (k, o) in &outs[1..] {
-        assert_eq!(o, &outs[0].1, "{k:?} differs from {:?}", outs[0].0);
+    // agree exactly, one row (the wide kernels' own one-row path) or many; the scalar
+    // reference differs only by rounding.
+    let shapes: [(&[usize], &[Activation]); 2] = [
+        (
+            &[82, 256, 128, 70],
+            &[Activation::Elu, Activation::Elu, Activation::Identity],
+        ),
+        (&[73, 200, 3], &[Activation::Tanh, Activation::Identity]),
+    ];
+    for (seed, (sizes, acts)) in shapes.into_iter().enumerate() {
+        let net = Net::random(sizes, acts, 7 + seed as u64);
+        let k0 = sizes[0];
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(8);
+        let x = uniform(&mut rng, 50 * k0, 1.0);
+        for rows in [1, 2, 50] {
+            let outs: Vec<(Kernel, Vec<f32>)> = [Kernel::Glam, Kernel::Avx2, Kernel::Avx512]
+                .into_iter()
+                .filter(|k| k.available())
+                .map(|k| {
+                    let mlp = Mlp::new(&net.specs(), k).unwrap();
+                    let mut s = mlp.scratch(rows);
+                    let o = mlp.forward(&x, k0, rows, &mut s).unwrap();
+                    (k, (0..rows).flat_map(|r| o.row(r).to_vec()).collect())
+                })
+                .collect();
+            for (k, o) in &outs[1..] {
+                assert_eq!(
+                    o, &outs[0].1,
+                    "{sizes:?} rows {rows}: {k:?} differs from {:?}",
+                    outs[0].0
+                );
+            }
+        }
     }
 }
 
@@ -225,4 +238,45 @@ fn best_kernel_is_available_and_names_round_trip() {
         assert_eq!(Kernel::from_name(k.name()), Some(k));
     }
     assert_eq!(Kernel::from_name("avx1024"), None);
+}
+
+#[test]
+fn a_callers_bias_replaces_the_first_layers_on_every_kernel() {
+    use Activation::*;
+    let net = Net::random(&[23, 40, 17], &[Elu, Identity], 11);
+    let mut shifted = Net::random(&[23, 40, 17], &[Elu, Identity], 11);
+    let bias: Vec<f32> = net.biases[0]
+        .iter()
+        .enumerate()
+        .map(|(i, b)| b + 0.01 * i as f32 - 0.2)
+        .collect();
+    shifted.biases[0] = bias.clone();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(12);
+    let x = uniform(&mut rng, 13 * 23, 1.0);
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let (a, b) = (
+            Mlp::new(&net.specs(), kernel).unwrap(),
+            Mlp::new(&shifted.specs(), kernel).unwrap(),
+        );
+        let (mut sa, mut sb) = (a.scratch(13), b.scratch(13));
+        let got = a.forward_with_bias(&x, 23, 13, &bias, &mut sa).unwrap();
+        let want = b.forward(&x, 23, 13, &mut sb).unwrap();
+        for r in 0..13 {
+            assert_eq!(got.row(r), want.row(r), "{kernel:?} row {r}");
+        }
+        assert!(matches!(
+            a.forward_with_bias(&x, 23, 13, &bias[1..], &mut sa),
+            Err(MlpError::LayerShape { layer: 0, .. })
+        ));
+        // The network's own bias is back on the next plain call.
+        let plain = a.forward(&x, 23, 13, &mut sa).unwrap().row(0).to_vec();
+        assert_eq!(
+            plain,
+            Mlp::new(&net.specs(), kernel)
+                .unwrap()
+                .forward(&x, 23, 13, &mut a.scratch(13))
+                .unwrap()
+                .row(0)
+        );
+    }
 }

@@ -95,7 +95,18 @@ pub struct PlannerConfig {
     /// the deadline: it may run that much slower than usual (a busy host, cold caches) and
     /// still end in time. The pieces are small, so the reserve is a few tenths of a ms.
     pub deadline_safety: f32,
+    /// Planner threads: the calling (control) thread plus `threads − 1` workers, created and
+    /// pinned with the workspace, each rolling out an equal share of the samples. The plan is
+    /// the same for every value. 1 (default) on a 2-core machine, where the simulator or the
+    /// bridge owns the other core.
+    pub threads: usize,
+    /// The CPU of each worker (`threads − 1` entries); empty: the online CPUs other than the
+    /// control thread's, in turn.
+    pub worker_cpus: Vec<usize>,
 }
+
+/// Most planner threads a config may ask for.
+pub const MAX_THREADS: usize = 64;
 
 /// The `[planner]` table: a profile name plus optional overrides.
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -123,6 +134,8 @@ pub struct PlannerSection {
     pub kernel: Option<String>,
     pub chunk_rows: Option<usize>,
     pub deadline_safety: Option<f32>,
+    pub threads: Option<usize>,
+    pub worker_cpus: Option<Vec<usize>>,
     /// Size the budget (samples, iterations, policy copies) by timing plans at start-up.
     /// Unset: yes for the realtime profile under the real-time clock when no budget field
     /// is given.
@@ -201,6 +214,8 @@ impl PlannerConfig {
             // `make bench`, "deadline overrun": with [D]'s 1.5 a slowed core made 3 % of the
             // plans cut by their deadline end more than 0.3 ms late; with 4, none of 600.
             deadline_safety: 4.0,
+            threads: 1,
+            worker_cpus: Vec::new(),
         }
     }
 
@@ -254,7 +269,9 @@ impl PlannerConfig {
             seed,
             kernel,
             chunk_rows,
-            deadline_safety
+            deadline_safety,
+            threads,
+            worker_cpus
         );
         c.validate()?;
         if let Some(share) = s.calibration_share {
@@ -383,6 +400,24 @@ impl PlannerConfig {
                 "must be in 0..=8192 (0: automatic)",
             ));
         }
+        if !(1..=MAX_THREADS).contains(&c.threads) {
+            return Err(bad(
+                "threads",
+                c.threads,
+                &format!("must be in 1..={MAX_THREADS}"),
+            ));
+        }
+        if !c.worker_cpus.is_empty() && c.worker_cpus.len() != c.threads - 1 {
+            return Err(bad(
+                "worker_cpus",
+                format!("{:?}", c.worker_cpus),
+                &format!(
+                    "must list one CPU per worker ({} for threads = {}), or be empty",
+                    c.threads - 1,
+                    c.threads
+                ),
+            ));
+        }
         if c.kernel != "auto" && gaitd_mlp::Kernel::from_name(&c.kernel).is_none() {
             return Err(bad(
                 "kernel",
@@ -473,6 +508,9 @@ mod tests {
             ("kernel = \"avx1024\"", "kernel"),
             ("chunk_rows = 100000", "chunk_rows"),
             ("deadline_safety = 0.5", "deadline_safety"),
+            ("threads = 0", "threads"),
+            ("threads = 65", "threads"),
+            ("threads = 2\nworker_cpus = [0, 1]", "worker_cpus"),
             ("calibration_share = 0.0", "calibration_share"),
             ("calibration_share = 1.5", "calibration_share"),
             ("calibrate = true\nsamples = 64", "planner.calibrate"),

@@ -6,16 +6,20 @@
 pub mod calibrate;
 pub mod config;
 pub mod estimator;
+mod factored;
 mod model;
 mod normalise;
+mod pool;
 
 pub use calibrate::{Calibration, CalibrationSpec};
 pub use config::{
     Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, PlannerSection,
-    DEFAULT_CALIBRATION_SHARE, MAX_HORIZON,
+    DEFAULT_CALIBRATION_SHARE, MAX_HORIZON, MAX_THREADS,
 };
 pub use estimator::{Estimator, EstimatorState, MAX_ESTIMATE};
+pub use factored::VARYING_LEN as STEP0_INPUTS;
 pub use model::{
     monotonic_ns, Costs, Fallback, Model, PlanInput, PlanOutput, PlanTimings, PlannerError, Workspace, D,
     GAMMA_TOLERANCE,
 };
+pub use pool::on_worker_start;

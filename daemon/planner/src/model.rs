@@ -8,13 +8,15 @@ use std::sync::Arc;
 use gaitd_mlp::{Activation as MlpActivation, Kernel, LayerSpec, Mlp, MlpError, Scratch};
 use gaitd_weights::obs::{self, slot, ACTION_DIM as A, GAIT_DIM as G, HISTORY as L, OBS_DIM as O};
 use gaitd_weights::{Activation, Dreamer, Network};
-use rand_core::SeedableRng;
+use rand_core::{RngCore, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use crate::config::{Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, MAX_HORIZON};
 use crate::estimator::{Estimator, EstimatorState};
+use crate::factored::{Factored, FactoredScratch, VARYING, VARYING_LEN};
 use crate::normalise::Normaliser;
+use crate::pool::Pool;
 
 /// Values sampled per step: the joint action and the gait vector.
 pub const D: usize = A + G;
@@ -117,8 +119,9 @@ struct Networks {
     policy_tails: Vec<Mlp>,
     /// The policy after its first layer.
     policy_head: Mlp,
-    dynamics: Mlp,
-    reward: Mlp,
+    /// Both factored for the rollouts' first step ([`Factored`]).
+    dynamics: Factored,
+    reward: Factored,
     value: Mlp,
 }
 
@@ -132,6 +135,8 @@ pub struct Model {
     policy_b1: Vec<f32>,
     policy_act1: MlpActivation,
     hidden1: usize,
+    /// Inputs of the dynamics' last layer (for the plain algorithm's count of work).
+    dynamics_last_inputs: usize,
     /// Rows of a rollout chunk between two deadline checks.
     chunk_rows: usize,
     norm: Normaliser,
@@ -151,12 +156,13 @@ pub struct Workspace {
     order: Box<[u32]>,
     /// Elite weights exp(T·(R − R_max)).
     weights: Box<[f32]>,
-    /// Rollout state of a batch: raw predicted observations `[B][O]`.
-    obs: Box<[f32]>,
-    /// Dynamics and reward input `[B][IN]`.
-    inp: Box<[f32]>,
-    /// Value input `[B][O]`.
-    vin: Box<[f32]>,
+    /// One per planner thread: lane 0 is the calling thread's (it also rolls out the warm
+    /// start), lane `i` worker `i`'s.
+    lanes: Box<[Lane]>,
+    pool: Pool,
+    /// This plan's shared part of the dynamics' and the reward's first layers at step 0.
+    z0_dynamics: Box<[f32]>,
+    z0_reward: Box<[f32]>,
     /// Policy copies' predicted frames, normalised, `[Mπ][H][O]`.
     frames: Box<[f32]>,
     /// Per-frame first-layer products of the last `L` frames, a ring `[L][L · hidden]`;
@@ -171,9 +177,6 @@ pub struct Workspace {
     pre: Box<[f32]>,
     /// The head's actions `[Mπ][A]`.
     pol_out: Box<[f32]>,
-    s_dynamics: Scratch,
-    s_reward: Scratch,
-    s_value: Scratch,
     mu: [[f32; D]; MAX_HORIZON],
     sigma: [[f32; D]; MAX_HORIZON],
     prev_mu: [[f32; D]; MAX_HORIZON],
@@ -188,6 +191,87 @@ pub struct Workspace {
     /// What the pieces of a plan cost, for the deadline checks.
     costs: Costs,
     clock: fn() -> u64,
+}
+
+/// One thread's rollout buffers, for its share of the samples, and its own cost estimates.
+struct Lane {
+    /// Raw predicted observations `[rows][O]`.
+    obs: Box<[f32]>,
+    /// Dynamics and reward input `[rows][IN]`.
+    inp: Box<[f32]>,
+    /// Value input `[rows][O]`.
+    vin: Box<[f32]>,
+    /// Step 0's varying inputs `[rows][VARYING_LEN]`.
+    var: Box<[f32]>,
+    s_dynamics: FactoredScratch,
+    s_reward: FactoredScratch,
+    s_value: Scratch,
+    sample_row_ns: f64,
+    rollout_row_ns: f64,
+    value_row_ns: f64,
+    /// Whether its last rollout finished before the deadline.
+    finished: bool,
+}
+
+/// What every lane reads during a rollout.
+#[derive(Clone, Copy)]
+struct Shared<'a> {
+    input: &'a PlanInput<'a>,
+    cloned: &'a [[f32; A]; MAX_HORIZON],
+    mu: &'a [[f32; D]; MAX_HORIZON],
+    sigma: &'a [[f32; D]; MAX_HORIZON],
+    /// This iteration's draw, which seeds every candidate's noise stream.
+    seed: u64,
+    z0_dynamics: &'a [f32],
+    z0_reward: &'a [f32],
+    deadline: u64,
+    clock: fn() -> u64,
+}
+
+/// A workspace split into what every planner thread reads ([`Shared`]) and the buffers the
+/// threads write, each a disjoint borrow.
+struct Parts<'a> {
+    shared: Shared<'a>,
+    lanes: &'a mut [Lane],
+    xs: &'a mut [f32],
+    returns: &'a mut [f32],
+    frames: &'a mut [f32],
+    pool: &'a Pool,
+}
+
+impl Workspace {
+    fn parts<'a>(&'a mut self, input: &'a PlanInput<'a>, seed: u64, deadline: u64) -> Parts<'a> {
+        Parts {
+            shared: Shared {
+                input,
+                cloned: &self.cloned,
+                mu: &self.mu,
+                sigma: &self.sigma,
+                seed,
+                z0_dynamics: &self.z0_dynamics,
+                z0_reward: &self.z0_reward,
+                deadline,
+                clock: self.clock,
+            },
+            lanes: &mut self.lanes,
+            xs: &mut self.xs,
+            returns: &mut self.returns,
+            frames: &mut self.frames,
+            pool: &self.pool,
+        }
+    }
+}
+
+/// A pointer each thread offsets to its own lane or rows only.
+struct Disjoint<T>(*mut T);
+
+// SAFETY: the pointer is only offset to elements that one thread alone touches.
+unsafe impl<T> Sync for Disjoint<T> {}
+
+impl<T> Disjoint<T> {
+    fn get(&self) -> *mut T {
+        self.0
+    }
 }
 
 /// Running estimates of what each piece of a plan costs (ns): one warm-start step (the
@@ -239,13 +323,27 @@ pub fn monotonic_ns() -> u64 {
 impl Workspace {
     /// The current cost estimates.
     pub fn costs(&self) -> Costs {
-        self.costs
+        Costs {
+            sample_row_ns: self.lanes[0].sample_row_ns,
+            rollout_row_ns: self.lanes[0].rollout_row_ns,
+            value_row_ns: self.lanes[0].value_row_ns,
+            ..self.costs
+        }
+    }
+
+    /// Planner threads (the caller and its workers).
+    pub fn threads(&self) -> usize {
+        self.pool.threads()
     }
 
     /// Starts the deadline checks from measured costs (calibration, warm-up) instead of the
     /// first plans' (cold caches, page faults).
     pub fn seed_costs(&mut self, c: Costs) {
         self.costs = c;
+        for l in self.lanes.iter_mut() {
+            (l.sample_row_ns, l.rollout_row_ns, l.value_row_ns) =
+                (c.sample_row_ns, c.rollout_row_ns, c.value_row_ns);
+        }
     }
 
     /// Replaces the clock of the deadline checks and timings (tests drive it by hand).
@@ -339,6 +437,32 @@ pub(crate) fn pack_layers(
 
 fn pack(name: &'static str, net: &Network, kernel: Kernel) -> Result<Mlp, PlannerError> {
     pack_layers(name, &net.layers, kernel)
+}
+
+/// The dynamics network with its last layer cut to the rows of `slot::PREDICTED`, in that
+/// order: the planner grounds every other slot, so the other outputs would be computed only
+/// to be overwritten (the trainer exports them as exact zeros).
+fn predicted_dynamics(net: &Network) -> Result<Vec<gaitd_weights::Layer>, PlannerError> {
+    let mut layers = net.layers.clone();
+    let last = layers
+        .last_mut()
+        .ok_or_else(|| PlannerError::Weights("the dynamics network has no layers".into()))?;
+    if last.outputs != O || last.weight.len() != O * last.inputs || last.bias.len() != O {
+        return Err(PlannerError::Weights(format!(
+            "the dynamics network's last layer gives {} outputs (expected {O}) with {} weights and {} biases",
+            last.outputs,
+            last.weight.len(),
+            last.bias.len()
+        )));
+    }
+    let k = last.inputs;
+    let (mut weight, mut bias) = (Vec::new(), Vec::new());
+    for o in slot::PREDICTED.into_iter().flatten() {
+        weight.extend_from_slice(&last.weight[o * k..(o + 1) * k]);
+        bias.push(last.bias[o]);
+    }
+    (last.outputs, last.weight, last.bias) = (slot::PREDICTED_LEN, weight, bias);
+    Ok(layers)
 }
 
 /// Rows of a rollout chunk: `configured`, or (0) the multiple of the kernel's row tile
@@ -439,8 +563,8 @@ impl Model {
             policy_frames,
             policy_tails,
             policy_head,
-            dynamics: pack("dynamics", &dreamer.dynamics, kernel)?,
-            reward: pack("reward", &dreamer.reward, kernel)?,
+            dynamics: Factored::new("dynamics", &predicted_dynamics(&dreamer.dynamics)?, kernel)?,
+            reward: Factored::new("reward", &dreamer.reward.layers, kernel)?,
             value: pack("value", &dreamer.value, kernel)?,
         };
         Ok(Model {
@@ -450,6 +574,7 @@ impl Model {
             policy_b1: first.bias.clone(),
             policy_act1: activation(first.activation),
             hidden1: hid,
+            dynamics_last_inputs: dreamer.dynamics.layers.last().map_or(0, |l| l.inputs),
             chunk_rows: chunk_rows(cfg.chunk_rows, kernel),
             norm,
             action_clip: m.control.action_clip,
@@ -490,7 +615,9 @@ impl Model {
             c.iterations as u64,
         );
         let nets = &self.nets;
-        let step = (nets.dynamics.macs_per_row() + nets.reward.macs_per_row()) as u64;
+        // The plain algorithm's dynamics predicts every slot.
+        let dynamics = nets.dynamics.macs_per_row() + (O - slot::PREDICTED_LEN) * self.dynamics_last_inputs;
+        let step = (dynamics + nets.reward.macs_per_row()) as u64;
         let policy = (L * O * self.hidden1 + nets.policy_head.macs_per_row()) as u64;
         p * h * policy + (p + n * m) * (h * step + nets.value.macs_per_row() as u64)
     }
@@ -500,8 +627,22 @@ impl Model {
         let c = &self.cfg;
         let (h, m, p) = (c.horizon, c.samples, c.policy_samples);
         let cands = m + p;
-        let batch = m.max(p);
         let nets = &self.nets;
+        let threads = c.threads.max(1);
+        let share = self.lane_rows(threads);
+        let lane = |rows: usize| Lane {
+            obs: vec![0.0; rows * O].into_boxed_slice(),
+            inp: vec![0.0; rows * IN].into_boxed_slice(),
+            vin: vec![0.0; rows * O].into_boxed_slice(),
+            var: vec![0.0; rows * VARYING_LEN].into_boxed_slice(),
+            s_dynamics: nets.dynamics.scratch(rows),
+            s_reward: nets.reward.scratch(rows),
+            s_value: nets.value.scratch(rows),
+            sample_row_ns: 0.0,
+            rollout_row_ns: 0.0,
+            value_row_ns: 0.0,
+            finished: true,
+        };
         Workspace {
             rng: Xoshiro256PlusPlus::seed_from_u64(c.seed),
             est: self.estimator.state(),
@@ -509,9 +650,12 @@ impl Model {
             returns: vec![0.0; cands].into_boxed_slice(),
             order: (0..cands as u32).collect(),
             weights: vec![0.0; cands].into_boxed_slice(),
-            obs: vec![0.0; batch * O].into_boxed_slice(),
-            inp: vec![0.0; batch * IN].into_boxed_slice(),
-            vin: vec![0.0; batch * O].into_boxed_slice(),
+            lanes: (0..threads)
+                .map(|i| lane(if i == 0 { share.max(p) } else { share }))
+                .collect(),
+            pool: Pool::new(threads, &c.worker_cpus),
+            z0_dynamics: vec![0.0; nets.dynamics.hidden()].into_boxed_slice(),
+            z0_reward: vec![0.0; nets.reward.hidden()].into_boxed_slice(),
             frames: vec![0.0; p * h * O].into_boxed_slice(),
             zring: vec![0.0; L * L * self.hidden1].into_boxed_slice(),
             z_oldest: 0,
@@ -521,9 +665,6 @@ impl Model {
             h1: vec![0.0; p * self.hidden1].into_boxed_slice(),
             pre: vec![0.0; self.hidden1].into_boxed_slice(),
             pol_out: vec![0.0; p * A].into_boxed_slice(),
-            s_dynamics: nets.dynamics.scratch(batch),
-            s_reward: nets.reward.scratch(batch),
-            s_value: nets.value.scratch(batch),
             mu: [[0.0; D]; MAX_HORIZON],
             sigma: [[0.0; D]; MAX_HORIZON],
             prev_mu: [[0.0; D]; MAX_HORIZON],
@@ -534,6 +675,12 @@ impl Model {
             costs: Costs::default(),
             clock: monotonic_ns,
         }
+    }
+
+    /// Samples per planner thread: an equal share, rounded up to whole row tiles.
+    fn lane_rows(&self, threads: usize) -> usize {
+        let tile = self.kernel.row_tile();
+        self.cfg.samples.div_ceil(threads).div_ceil(tile) * tile
     }
 
     /// The estimator this model fills frames with.
@@ -665,8 +812,13 @@ impl Model {
             return PlanOutput::unplanned(action, gait, Fallback::Deadline, t0, clock(), deadline);
         }
 
-        // 1. Warm start: Mπ policy copies through the dynamics.
-        self.reset_rollout(ws, input, m, p);
+        // 1. Warm start: Mπ policy copies through the dynamics, on lane 0. First the part of
+        // step 0's first layers that every candidate shares.
+        self.shared_parts(ws, input);
+        for b in 0..p {
+            ws.lanes[0].obs[b * O..(b + 1) * O].copy_from_slice(input.obs);
+        }
+        ws.returns[m..m + p].fill(0.0);
         let mut fallback = Fallback::None;
         for k in 0..h {
             let step_start = clock();
@@ -684,15 +836,38 @@ impl Model {
                 break;
             }
             self.policy_step(ws, input, m, k);
-            self.step(ws, input, m, 0..p, k);
+            let Parts {
+                shared,
+                lanes,
+                xs,
+                returns,
+                frames,
+                ..
+            } = ws.parts(input, 0, deadline);
+            self.step(
+                &mut lanes[0],
+                &shared,
+                &xs[m * h * D..],
+                &mut returns[m..m + p],
+                0..p,
+                k,
+            );
             for copy in 0..p {
                 let f = (copy * h + k) * O;
-                self.normalised(&ws.obs[copy * O..(copy + 1) * O], &mut ws.frames[f..f + O]);
+                self.normalised(&lanes[0].obs[copy * O..(copy + 1) * O], &mut frames[f..f + O]);
             }
             record(&mut ws.costs.warm_step_ns, (clock() - step_start) as f64);
         }
-        if fallback == Fallback::None && !self.terminal(ws, m, p, deadline) {
-            fallback = Fallback::Deadline;
+        if fallback == Fallback::None {
+            let Parts {
+                shared,
+                lanes,
+                returns,
+                ..
+            } = ws.parts(input, 0, deadline);
+            if !self.terminal(&mut lanes[0], &shared, &mut returns[m..m + p], p) {
+                fallback = Fallback::Deadline;
+            }
         }
         let t1 = clock();
 
@@ -731,12 +906,7 @@ impl Model {
                 break;
             }
             let start = clock();
-            if !self.sample(ws, m, deadline) {
-                fallback = Fallback::Deadline;
-                break;
-            }
-            self.reset_rollout(ws, input, 0, m);
-            if !self.rollout(ws, input, m, deadline) || !self.terminal(ws, 0, m, deadline) {
+            if !self.rollouts(ws, input, deadline) {
                 fallback = Fallback::Deadline;
                 break;
             }
@@ -826,34 +996,104 @@ impl Model {
         ws.cloned[k].copy_from_slice(&ws.xs[x0..x0 + A]);
     }
 
-    /// Every batch row starts at the current observation; candidate returns start at 0.
-    fn reset_rollout(&self, ws: &mut Workspace, input: &PlanInput, first: usize, rows: usize) {
-        for b in 0..rows {
-            ws.obs[b * O..(b + 1) * O].copy_from_slice(input.obs);
+    /// The first layers' product with what every candidate's step 0 shares: the current
+    /// observation, normalised, its varying slots (and the action) zero.
+    fn shared_parts(&self, ws: &mut Workspace, input: &PlanInput) {
+        let lane = &mut ws.lanes[0];
+        let row = &mut lane.inp[..IN];
+        self.normalised(input.obs, row);
+        for &i in &VARYING {
+            row[i] = 0.0;
         }
-        ws.returns[first..first + rows].fill(0.0);
+        let row = &lane.inp[..IN];
+        let ok = self
+            .nets
+            .dynamics
+            .shared_part(row, &mut ws.z0_dynamics, &mut lane.s_dynamics)
+            .and_then(|_| {
+                self.nets
+                    .reward
+                    .shared_part(row, &mut ws.z0_reward, &mut lane.s_reward)
+            });
+        if ok.is_err() {
+            // Sizes are fixed at start-up, so this does not happen; NaN makes every return
+            // invalid and the plan falls back instead of using stale values.
+            ws.z0_dynamics.fill(f32::NAN);
+            ws.z0_reward.fill(f32::NAN);
+        }
     }
 
-    /// Sample `M` trajectories from N(μ, σ): actions clipped, gaits wrapped. A chunk of rows
-    /// at a time, with a deadline check before each (the paper's 500 × 6 × 15 normal samples
-    /// take about as long as a rollout step). False when the deadline stopped it.
-    fn sample(&self, ws: &mut Workspace, m: usize, deadline: u64) -> bool {
-        let c = &self.cfg;
-        let h = self.cfg.horizon;
-        let clock = ws.clock;
+    /// One iteration's `M` trajectories, sampled and rolled out through every step and the
+    /// terminal value, each planner thread doing its own share of them on its own lane. Row
+    /// `j`'s noise comes from its own stream (seeded from this iteration's draw and `j`) and
+    /// every row is computed the same whichever thread and chunk it falls in, so the returns,
+    /// and the plan, do not depend on the thread count. False when the deadline stopped any
+    /// thread.
+    fn rollouts(&self, ws: &mut Workspace, input: &PlanInput, deadline: u64) -> bool {
+        let (m, hd) = (self.cfg.samples, self.cfg.horizon * D);
+        let seed = ws.rng.next_u64();
+        let Parts {
+            shared,
+            lanes,
+            xs,
+            returns,
+            pool,
+            ..
+        } = ws.parts(input, seed, deadline);
+        if lanes.len() == 1 {
+            return self.roll_lane(&mut lanes[0], &shared, &mut xs[..m * hd], &mut returns[..m], 0);
+        }
+        let share = self.lane_rows(lanes.len());
+        let lane_ptr = Disjoint(lanes.as_mut_ptr());
+        let (xs_ptr, ret_ptr) = (Disjoint(xs.as_mut_ptr()), Disjoint(returns.as_mut_ptr()));
+        pool.run(&|w| {
+            let (first, end) = ((w * share).min(m), ((w + 1) * share).min(m));
+            // SAFETY: thread `w` alone touches lane `w` and the trajectories and returns of its
+            // candidates `first..end` (the shares are disjoint and within `m`); `run` returns
+            // only after every thread is done with them.
+            let (lane, x, ret) = unsafe {
+                (
+                    &mut *lane_ptr.get().add(w),
+                    std::slice::from_raw_parts_mut(xs_ptr.get().add(first * hd), (end - first) * hd),
+                    std::slice::from_raw_parts_mut(ret_ptr.get().add(first), end - first),
+                )
+            };
+            lane.finished = self.roll_lane(lane, &shared, x, ret, first);
+        });
+        lanes.iter().all(|l| l.finished)
+    }
+
+    /// Candidates `first..first + returns.len()` (trajectories `xs`) on `lane`, a chunk of
+    /// rows at a time with a deadline check before each: sampled from N(μ, σ) (actions
+    /// clipped, gaits wrapped), then from the current observation through every step, then the
+    /// terminal value. False when the deadline stopped it.
+    fn roll_lane(
+        &self,
+        lane: &mut Lane,
+        sh: &Shared,
+        xs: &mut [f32],
+        returns: &mut [f32],
+        first: usize,
+    ) -> bool {
+        let (rows, h) = (returns.len(), self.cfg.horizon);
+        let safety = self.cfg.deadline_safety;
         let mut b = 0;
-        while b < m {
-            let e = (b + self.chunk_rows).min(m);
-            let t = clock();
-            if would_miss(c.deadline_safety, &mut ws.costs.sample_row_ns, e - b, t, deadline) {
+        while b < rows {
+            let e = (b + self.chunk_rows).min(rows);
+            let t = (sh.clock)();
+            if would_miss(safety, &mut lane.sample_row_ns, e - b, t, sh.deadline) {
                 return false;
             }
             for j in b..e {
+                // One stream per candidate (SplitMix64 seeding decorrelates neighbouring ids).
+                let id = (first + j) as u64;
+                let mut rng =
+                    Xoshiro256PlusPlus::seed_from_u64(sh.seed ^ id.wrapping_mul(0x9e37_79b9_7f4a_7c15));
                 for k in 0..h {
-                    let x = &mut ws.xs[(j * h + k) * D..(j * h + k + 1) * D];
+                    let x = &mut xs[(j * h + k) * D..(j * h + k + 1) * D];
                     for (d, xd) in x.iter_mut().enumerate() {
-                        let e: f32 = StandardNormal.sample(&mut ws.rng);
-                        let v = ws.mu[k][d] + ws.sigma[k][d] * e;
+                        let n: f32 = StandardNormal.sample(&mut rng);
+                        let v = sh.mu[k][d] + sh.sigma[k][d] * n;
                         *xd = if d < A {
                             v.clamp(-self.action_clip, self.action_clip)
                         } else {
@@ -862,90 +1102,103 @@ impl Model {
                     }
                 }
             }
-            record(&mut ws.costs.sample_row_ns, (clock() - t) as f64 / (e - b) as f64);
+            record(
+                &mut lane.sample_row_ns,
+                ((sh.clock)() - t) as f64 / (e - b) as f64,
+            );
             b = e;
         }
-        true
-    }
-
-    /// The `rows` sampled trajectories through every step, a chunk of rows at a time, with a
-    /// deadline check before each chunk. False when the deadline stopped it.
-    fn rollout(&self, ws: &mut Workspace, input: &PlanInput, rows: usize, deadline: u64) -> bool {
-        let c = &self.cfg;
-        let clock = ws.clock;
-        for k in 0..self.cfg.horizon {
+        for b in 0..rows {
+            lane.obs[b * O..(b + 1) * O].copy_from_slice(sh.input.obs);
+        }
+        returns.fill(0.0);
+        for k in 0..h {
             let mut b = 0;
             while b < rows {
                 let e = (b + self.chunk_rows).min(rows);
-                let t = clock();
-                if would_miss(
-                    c.deadline_safety,
-                    &mut ws.costs.rollout_row_ns,
-                    e - b,
-                    t,
-                    deadline,
-                ) {
+                let t = (sh.clock)();
+                if would_miss(safety, &mut lane.rollout_row_ns, e - b, t, sh.deadline) {
                     return false;
                 }
-                self.step(ws, input, 0, b..e, k);
+                self.step(lane, sh, xs, returns, b..e, k);
                 record(
-                    &mut ws.costs.rollout_row_ns,
-                    (clock() - t) as f64 / (e - b) as f64,
+                    &mut lane.rollout_row_ns,
+                    ((sh.clock)() - t) as f64 / (e - b) as f64,
                 );
                 b = e;
             }
         }
-        true
+        self.terminal(lane, sh, returns, rows)
     }
 
-    /// One step `k` for batch rows `rows`, which are candidates `first + rows`: ground the
-    /// step's gait, run dynamics and reward, add the discounted reward and the two deployment
-    /// terms, advance the observations and ground the known slots.
+    /// One step `k` for lane rows `rows`, whose trajectories and returns are `xs` and `returns`
+    /// from row 0: ground the step's gait, run dynamics and reward, add the discounted
+    /// reward and the two deployment terms, advance the observations and ground the known
+    /// slots.
     fn step(
         &self,
-        ws: &mut Workspace,
-        input: &PlanInput,
-        first: usize,
+        lane: &mut Lane,
+        sh: &Shared,
+        xs: &[f32],
+        returns: &mut [f32],
         rows: std::ops::Range<usize>,
         k: usize,
     ) {
         let c = &self.cfg;
         let h = c.horizon;
+        let (input, cloned) = (sh.input, sh.cloned);
         let freq = input.obs[slot::GAIT_FREQ.start];
         let phase = obs::wrap01(input.clock_phase + freq * self.dt * k as f32);
         for b in rows.clone() {
-            let x = &ws.xs[((first + b) * h + k) * D..((first + b) * h + k + 1) * D];
-            let o = &mut ws.obs[b * O..(b + 1) * O];
+            let x = &xs[(b * h + k) * D..(b * h + k + 1) * D];
+            let o = &mut lane.obs[b * O..(b + 1) * O];
             let g = [x[A], x[A + 1], x[A + 2]];
             o[slot::GAIT].copy_from_slice(&g);
             obs::set_clock(o, phase, g);
-            let inp = &mut ws.inp[b * IN..(b + 1) * IN];
-            self.normalised(o, inp);
-            inp[O..].copy_from_slice(&x[..A]);
+            if k == 0 {
+                // Only the varying inputs: the rest is in the shared parts.
+                let v = &mut lane.var[b * VARYING_LEN..(b + 1) * VARYING_LEN];
+                for (vi, &i) in v.iter_mut().zip(&VARYING[..VARYING_LEN - A]) {
+                    *vi = self.norm.slot(i, o[i]);
+                }
+                v[VARYING_LEN - A..].copy_from_slice(&x[..A]);
+            } else {
+                let inp = &mut lane.inp[b * IN..(b + 1) * IN];
+                self.normalised(o, inp);
+                inp[O..].copy_from_slice(&x[..A]);
+            }
         }
-        let Workspace {
+        let Lane {
             inp,
+            var,
             s_dynamics,
             s_reward,
             obs,
-            xs,
-            returns,
-            cloned,
             ..
-        } = ws;
+        } = lane;
         let n = rows.len();
-        let chunk = &inp[rows.start * IN..];
-        let (Ok(delta), Ok(rew)) = (
-            self.nets.dynamics.forward(chunk, IN, n, s_dynamics),
-            self.nets.reward.forward(chunk, IN, n, s_reward),
-        ) else {
-            returns[first + rows.start..first + rows.end].fill(f32::NAN);
+        let (dynamics, reward) = (&self.nets.dynamics, &self.nets.reward);
+        let (delta, rew) = if k == 0 {
+            let chunk = &var[rows.start * VARYING_LEN..];
+            (
+                dynamics.forward_step0(chunk, n, sh.z0_dynamics, s_dynamics),
+                reward.forward_step0(chunk, n, sh.z0_reward, s_reward),
+            )
+        } else {
+            let chunk = &inp[rows.start * IN..];
+            (
+                dynamics.forward(chunk, n, s_dynamics),
+                reward.forward(chunk, n, s_reward),
+            )
+        };
+        let (Ok(delta), Ok(rew)) = (delta, rew) else {
+            returns[rows].fill(f32::NAN);
             return;
         };
         let discount = self.discount[k];
         let al = &c.alphas;
         for (r, b) in rows.enumerate() {
-            let cand = first + b;
+            let cand = b;
             let x = &xs[(cand * h + k) * D..(cand * h + k + 1) * D];
             let rw = rew.row(r);
             let learned = al[0] * rw[0] + al[1] * rw[1] + al[2] * rw[2] + al[3] * rw[3];
@@ -964,14 +1217,13 @@ impl Model {
                 let d = obs::wrap_half(x[A + i] - before);
                 gait_change += d * d;
             }
-            returns[cand] += discount * (learned - al[4] * divergence - al[5] * gait_change);
+            returns[b] += discount * (learned - al[4] * divergence - al[5] * gait_change);
 
             let o = &mut obs[b * O..(b + 1) * O];
-            for (v, dv) in o.iter_mut().zip(delta.row(r)) {
-                *v += dv;
-            }
-            for s in [slot::COMMAND, slot::GAIT_FREQ, slot::GAIT_DUTY] {
-                o[s.clone()].copy_from_slice(&input.obs[s]);
+            // The command, frequency and duty stay as the rollout's start copied them.
+            let predicted = slot::PREDICTED.into_iter().flatten();
+            for (i, dv) in predicted.zip(delta.row(r)) {
+                o[i] += dv;
             }
             if k == 0 {
                 o[slot::LAST_ACTION].copy_from_slice(&input.obs[slot::ACTION]);
@@ -983,39 +1235,39 @@ impl Model {
         }
     }
 
-    /// Adds γ^H·Σ_i α_i·V(n(ô_H))_i to candidates `first..first + rows`: the value's per-term
-    /// returns weighed with the running reward's α, so retuning α keeps the two consistent.
-    /// A chunk at a time with a deadline check before each. False when the deadline stopped it.
-    fn terminal(&self, ws: &mut Workspace, first: usize, rows: usize, deadline: u64) -> bool {
+    /// Adds γ^H·Σ_i α_i·V(n(ô_H))_i to the returns of the lane's first `rows` rows: the
+    /// value's per-term returns weighed with the running reward's α, so retuning α keeps the
+    /// two consistent. A chunk at a time with a deadline check before each. False when the
+    /// deadline stopped it.
+    fn terminal(&self, lane: &mut Lane, sh: &Shared, returns: &mut [f32], rows: usize) -> bool {
         let c = &self.cfg;
-        let clock = ws.clock;
         let discount = self.discount[self.cfg.horizon];
         let mut b = 0;
         while b < rows {
             let e = (b + self.chunk_rows).min(rows);
-            let t = clock();
-            if would_miss(c.deadline_safety, &mut ws.costs.value_row_ns, e - b, t, deadline) {
+            let t = (sh.clock)();
+            if would_miss(c.deadline_safety, &mut lane.value_row_ns, e - b, t, sh.deadline) {
                 return false;
             }
             for r in b..e {
-                self.normalised(&ws.obs[r * O..(r + 1) * O], &mut ws.vin[r * O..(r + 1) * O]);
+                self.normalised(&lane.obs[r * O..(r + 1) * O], &mut lane.vin[r * O..(r + 1) * O]);
             }
             match self
                 .nets
                 .value
-                .forward(&ws.vin[b * O..], O, e - b, &mut ws.s_value)
+                .forward(&lane.vin[b * O..], O, e - b, &mut lane.s_value)
             {
                 Ok(v) => {
                     let al = &c.alphas;
-                    for r in b..e {
-                        let v = v.row(r - b);
+                    for (i, ret) in returns[b..e].iter_mut().enumerate() {
+                        let v = v.row(i);
                         let value = al[0] * v[0] + al[1] * v[1] + al[2] * v[2] + al[3] * v[3];
-                        ws.returns[first + r] += discount * value;
+                        *ret += discount * value;
                     }
                 }
-                Err(_) => ws.returns[first + b..first + e].fill(f32::NAN),
+                Err(_) => returns[b..e].fill(f32::NAN),
             }
-            record(&mut ws.costs.value_row_ns, (clock() - t) as f64 / (e - b) as f64);
+            record(&mut lane.value_row_ns, ((sh.clock)() - t) as f64 / (e - b) as f64);
             b = e;
         }
         true

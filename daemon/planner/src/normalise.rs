@@ -26,6 +26,11 @@ impl Normaliser {
         })
     }
 
+    /// Slot `i` of `n(o)` from its raw value (the same arithmetic as [`Normaliser::apply`]).
+    pub(crate) fn slot(&self, i: usize, v: f32) -> f32 {
+        (v - self.mean[i]) * self.inv_std[i]
+    }
+
     /// The first `O` values of `out` from those of `o`; a non-finite value stays non-finite.
     pub(crate) fn apply(&self, o: &[f32], out: &mut [f32]) {
         for j in 0..O {

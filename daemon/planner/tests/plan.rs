@@ -105,6 +105,80 @@ fn chunking_the_rollouts_does_not_change_the_plan() {
     assert_eq!(plans[0], plans[2]);
 }
 
+#[test]
+fn the_plan_is_the_same_on_one_two_and_three_threads() {
+    // 64 samples: shares of 36 + 28 rows on two threads, 24 + 24 + 16 on three (row tiles
+    // of 6), chunked inside each share.
+    let d = gaitd_weights::random(4, &[256, 128]).unwrap();
+    let plans: Vec<_> = [1, 2, 3]
+        .into_iter()
+        .map(|threads| {
+            let model = Model::new(&d, PlannerConfig { threads, ..small() }).unwrap();
+            assert_eq!(model.workspace().threads(), threads);
+            run(&model, 4)
+        })
+        .collect();
+    assert_eq!(plans[0], plans[1]);
+    assert_eq!(plans[0], plans[2]);
+    let paper = |threads| {
+        let model = Model::new(
+            &d,
+            PlannerConfig {
+                threads,
+                ..PlannerConfig::paper()
+            },
+        )
+        .unwrap();
+        run(&model, 2)
+    };
+    assert_eq!(paper(1), paper(2));
+}
+
+static SHARED_READS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// A clock every thread shares: each read advances it 1 µs.
+fn shared_clock() -> u64 {
+    SHARED_READS.fetch_add(1, std::sync::atomic::Ordering::Relaxed) * 1000
+}
+
+#[test]
+fn on_two_threads_a_deadline_inside_the_rollouts_stops_the_plan() {
+    let d = gaitd_weights::random(6, &[256, 128]).unwrap();
+    let cfg = PlannerConfig {
+        output: OutputMode::Mean,
+        init_mean: gaitd_planner::InitMean::Policy,
+        ..small()
+    };
+    for threads in [1, 2] {
+        let model = Model::new(
+            &d,
+            PlannerConfig {
+                threads,
+                ..cfg.clone()
+            },
+        )
+        .unwrap();
+        let mut ws = model.workspace();
+        ws.set_clock(shared_clock);
+        let mut o = observation();
+        model.push_observation(&mut ws, &mut o);
+        let full = model.plan(&mut ws, &input(&o));
+        assert_eq!((full.fallback, full.iterations), (Fallback::None, 3));
+        // A deadline half a plan away (in clock reads) falls inside the iterations.
+        let mut inp = input(&o);
+        inp.deadline_ns = shared_clock() + full.timings.total_ns / 2;
+        let cut = model.plan(&mut ws, &inp);
+        assert_eq!(cut.fallback, Fallback::Deadline, "{threads} threads");
+        assert!(cut.iterations < 3, "{threads} threads: {}", cut.iterations);
+        assert!(cut.action.iter().all(|a| a.is_finite()));
+        assert_eq!(
+            cut.action,
+            model.policy_action(&mut ws),
+            "{threads} threads: the warm-start (policy) action"
+        );
+    }
+}
+
 thread_local! {
     static READS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
 }

@@ -47,6 +47,8 @@ COMMAND, GAIT_SL, FREQ, DUTY = slice(9, 12), slice(12, 15), 15, 16
 CLOCK_SIN, CLOCK_COS = slice(17, 21), slice(21, 25)
 JOINTS = slice(25, 49)  # joint_pos 25..37, joint_vel 37..49: predicted, never grounded
 ACTION, LAST_ACTION = slice(49, 61), slice(61, 73)
+# The slots the dynamics model predicts (gaitd_weights::obs::slot::PREDICTED).
+PREDICTED = np.r_[0:9, 25:49]
 
 NETWORKS = {
     "policy": [HISTORY * OBS, 256, 128, ACT],
@@ -128,6 +130,11 @@ def load_weights(directory, gamma):
             if w.shape != (n_out, n_in) or b.shape != (n_out,):
                 raise ValueError(f"{net}.{i}: shapes {w.shape} {b.shape}")
             layers.append((w, b))
+        if net == "dynamics":
+            # Only the predicted slots' rows, as the Rust planner packs them: the grounded
+            # slots' outputs would be overwritten (the trainer exports them as zeros).
+            w, b = layers[-1]
+            layers[-1] = (w[PREDICTED], b[PREDICTED])
         params[net] = layers
         activations[net] = tuple(acts)
     return params, activations
@@ -209,7 +216,11 @@ def make_plan(cfg, activations, loop="fori"):
             r = terms @ alpha_r
             r = r - alpha_clone * jnp.sum((a - a_cloned_k) ** 2, axis=1)
             r = r - alpha_gait * jnp.sum(wrap_half(g - g_last) ** 2, axis=1)
-            return x + delta, r
+            nxt = jnp.concatenate(
+                [x[:, 0:9] + delta[:, 0:9], x[:, 9:25], x[:, JOINTS] + delta[:, 9:], x[:, 49:]],
+                axis=1,
+            )
+            return nxt, r
 
         def terminal(pred, g, a_last, a_last2):
             x = ground(pred, H, g, a_last, a_last2)

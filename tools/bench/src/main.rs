@@ -12,6 +12,7 @@ mod kernels;
 mod overrun;
 mod peak;
 mod plans;
+mod roofline;
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -39,6 +40,10 @@ struct Cli {
     /// Plans per variant of the deadline-overrun benchmark (0 skips it).
     #[arg(long, default_value_t = 200)]
     overrun_plans: usize,
+    /// Planner threads of the multi-core paper-plan row (1 skips it); the workers run on the
+    /// other online cores.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
     /// Skip the JAX reference.
     #[arg(long)]
     no_jax: bool,
@@ -224,6 +229,127 @@ fn main() -> Result<()> {
             },
         );
         rust_p50.push((cfg.clone(), r.total.p50));
+        if cfg.profile == "paper" && cli.threads > 1 {
+            let k = cli.threads;
+            let rk = plans::time_plans(
+                &dreamer,
+                PlannerConfig {
+                    threads: k,
+                    ..cfg.clone()
+                },
+                *n,
+            )?;
+            print_row(
+                &mut out,
+                &Row {
+                    what: "plan".into(),
+                    by: format!("gaitd ({}, {} threads)", rk.kernel, rk.threads),
+                    config: describe(cfg, *n),
+                    p50: Some(rk.total.p50),
+                    p99: Some(rk.total.p99),
+                    p999: Some(rk.total.p999),
+                    max: Some(rk.total.max),
+                    gflops: Some(rk.gflops),
+                    detail: format!(
+                        "{:.2}× the 1-thread plan at p50; plans {} the 1-thread plans (same seed); p50 rollouts {:.3} ms",
+                        r.total.p50 / rk.total.p50,
+                        if rk.plans_hash == r.plans_hash { "identical to" } else { "DIFFERENT from" },
+                        rk.rollout.p50
+                    ),
+                    ..Row::default()
+                },
+            );
+        }
+    }
+
+    // 3b. The roofline of the paper plan with the best kernel.
+    if !skip {
+        let kernel = Kernel::best();
+        let peak = widest;
+        let chunk = gaitd_planner::Model::new(&dreamer, PlannerConfig::paper())?.chunk_rows();
+        let shapes = roofline::paper_shapes(chunk);
+        let mut per_net: Vec<(&str, f64)> = Vec::new();
+        let mut real_flops = 0.0;
+        let mut separate_first = 0.0;
+        for s in &shapes {
+            let t = roofline::time_layer(kernel, s);
+            if s.net == "dynamics" && s.layer.starts_with("1, steps") {
+                separate_first = t.gflops(s);
+            }
+            let flops = 2.0 * (s.inputs * s.outputs * s.batch) as f64;
+            let act = (t.full_s - t.identity_s).max(0.0) / t.full_s;
+            let pack = t.pack_s / t.full_s;
+            let pad = (t.padded_outputs - s.outputs) as f64 / t.padded_outputs as f64;
+            let fma_loop =
+                flops * t.padded_outputs as f64 / s.outputs as f64 / (t.identity_s - t.pack_s).max(1e-12)
+                    * 1e-9;
+            let plan_ms = t.full_s * 1e3 * s.rows_per_plan as f64 / s.batch as f64;
+            real_flops += 2.0 * (s.inputs * s.outputs * s.rows_per_plan) as f64;
+            if s.rows_per_plan > 0 {
+                match per_net.iter_mut().find(|(n, _)| *n == s.net) {
+                    Some((_, ms)) => *ms += plan_ms,
+                    None => per_net.push((s.net, plan_ms)),
+                }
+            }
+            let weights = 4 * s.inputs * t.padded_outputs;
+            print_row(
+                &mut out,
+                &Row {
+                    what: "roofline".into(),
+                    by: kernel.name().into(),
+                    config: format!(
+                        "{} layer {}: {}→{} {:?}, batch {}",
+                        s.net, s.layer, s.inputs, s.outputs, s.activation, s.batch
+                    ),
+                    p50: Some(t.full_s * 1e3),
+                    gflops: Some(t.gflops(s)),
+                    peak_share: format!("{:.0}%", 100.0 * t.gflops(s) / peak),
+                    detail: format!(
+                        "time: activation {:.0}%, packing {:.0}%, padding {:.0}%; FMA loop at {:.0}% of peak; weights {} KiB in {}; {}",
+                        100.0 * act,
+                        100.0 * pack,
+                        100.0 * pad * (1.0 - act - pack),
+                        100.0 * fma_loop / peak,
+                        weights / 1024,
+                        roofline::cache_level_holding(weights),
+                        if s.rows_per_plan > 0 {
+                            format!("{plan_ms:.1} ms per paper plan")
+                        } else {
+                            format!(
+                                "{:.1} GFLOP/s against {:.1} for the two 85→256 products apart",
+                                t.gflops(s),
+                                separate_first
+                            )
+                        }
+                    ),
+                    ..Row::default()
+                },
+            );
+        }
+        if let Some((_, p50)) = rust_p50.iter().find(|(c, _)| c.profile == "paper") {
+            let layers: f64 = per_net.iter().map(|(_, ms)| ms).sum();
+            let parts: Vec<String> = per_net.iter().map(|(n, ms)| format!("{n} {ms:.1}")).collect();
+            let real = real_flops / (p50 * 1e-3) * 1e-9;
+            print_row(
+                &mut out,
+                &Row {
+                    what: "roofline".into(),
+                    by: kernel.name().into(),
+                    config: "whole paper plan, 1 thread: its layers timed alone against the plan".into(),
+                    p50: Some(*p50),
+                    gflops: Some(real),
+                    peak_share: format!("{:.0}%", 100.0 * real / peak),
+                    detail: format!(
+                        "the layers above add up to {layers:.1} ms ({:.0}% of the plan: {}); the other {:.1} ms ({:.0}%) is sampling, grounding, normalising, returns, the warm start's first layer and the refit",
+                        100.0 * layers / p50,
+                        parts.join(", "),
+                        p50 - layers,
+                        100.0 * (p50 - layers) / p50
+                    ),
+                    ..Row::default()
+                },
+            );
+        }
     }
 
     // 4. The realtime budget calibrated on this core at 330 Hz, with the widest kernel and

@@ -34,6 +34,9 @@ pub struct PlanResult {
     pub rollout: Percentiles,
     pub refit: Percentiles,
     pub gflops: f64,
+    pub threads: usize,
+    /// FNV-1a over every timed plan's action and gait bits: equal for equal plans.
+    pub plans_hash: u64,
 }
 
 /// The standing observation the benchmark plans from (the same as the JAX script's).
@@ -51,6 +54,7 @@ pub fn time_plans(dreamer: &Dreamer, cfg: PlannerConfig, n: usize) -> Result<Pla
     let mut ws = model.workspace();
     let mut o = observation();
     let mut gait = [0.5, 0.0, 0.0];
+    let mut hash = 0xcbf2_9ce4_8422_2325u64;
     let mut t = [
         Vec::with_capacity(n),
         Vec::with_capacity(n),
@@ -69,6 +73,11 @@ pub fn time_plans(dreamer: &Dreamer, cfg: PlannerConfig, n: usize) -> Result<Pla
             },
         );
         gait = out.gait;
+        for v in out.action.iter().chain(&out.gait) {
+            for b in v.to_bits().to_le_bytes() {
+                hash = (hash ^ b as u64).wrapping_mul(0x100_0000_01b3);
+            }
+        }
         if i >= 5 {
             let tm = out.timings;
             t[0].push(tm.total_ns);
@@ -85,6 +94,8 @@ pub fn time_plans(dreamer: &Dreamer, cfg: PlannerConfig, n: usize) -> Result<Pla
         rollout: percentiles(&mut t[2]),
         refit: percentiles(&mut t[3]),
         gflops: 2.0 * model.macs_per_plan() as f64 / (total.p50 * 1e-3) * 1e-9,
+        threads: ws.threads(),
+        plans_hash: hash,
     })
 }
 

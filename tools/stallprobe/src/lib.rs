@@ -151,8 +151,9 @@ fn probe(
     }
 }
 
-/// "AMD EPYC (x86_64, 2 CPUs, AVX2 FMA)": the CPU model and the ISA the planner's kernels can
-/// use, from /proc/cpuinfo.
+/// "AMD EPYC (family 23 model 1, x86_64, 2 CPUs, AVX2 FMA)": the CPU model (with its family
+/// and model numbers where the name alone is ambiguous, as a hypervisor's generic names are)
+/// and the ISA the planner's kernels can use, from /proc/cpuinfo.
 pub fn cpu_description() -> String {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let field = |key: &str| {
@@ -169,8 +170,12 @@ pub fn cpu_description() -> String {
         .map(str::to_uppercase)
         .collect();
     let cpus = info.lines().filter(|l| l.starts_with("processor")).count();
+    let family = match (field("cpu family"), field("model\t")) {
+        (Some(f), Some(m)) => format!("family {f} model {m}, "),
+        _ => String::new(),
+    };
     format!(
-        "{model} ({}, {cpus} CPUs, {})",
+        "{model} ({family}{}, {cpus} CPUs, {})",
         std::env::consts::ARCH,
         if isa.is_empty() {
             "no AVX2".to_string()

@@ -9,11 +9,10 @@ use crate::PackedLayer;
 pub const NR: usize = 12;
 pub const MR: usize = 4;
 
-pub fn gemm(layer: &PackedLayer, x: &[f32], ldx: usize, rows: usize, y: &mut [f32], ldy: usize) {
+pub fn gemm(layer: &PackedLayer, b: &[f32], x: &[f32], ldx: usize, rows: usize, y: &mut [f32], ldy: usize) {
     let k = layer.k;
     let panels = layer.n_pad / NR;
     let w = layer.packed.as_slice();
-    let b = layer.bias.as_slice();
     let mut r = 0;
     while r < rows {
         let mr = (rows - r).min(MR);

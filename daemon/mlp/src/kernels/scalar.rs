@@ -2,10 +2,9 @@
 
 use crate::PackedLayer;
 
-pub fn gemm(layer: &PackedLayer, x: &[f32], ldx: usize, rows: usize, y: &mut [f32], ldy: usize) {
+pub fn gemm(layer: &PackedLayer, b: &[f32], x: &[f32], ldx: usize, rows: usize, y: &mut [f32], ldy: usize) {
     let (k, n) = (layer.k, layer.n);
     let w = layer.packed.as_slice();
-    let b = layer.bias.as_slice();
     for r in 0..rows {
         let xr = &x[r * ldx..r * ldx + k];
         for o in 0..n {
