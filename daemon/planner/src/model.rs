@@ -3,6 +3,7 @@
 //! [`Model::workspace`] at start-up. [`Model::plan`] is Algorithm 1 (see the crate README)
 //! and allocates nothing.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use gaitd_mlp::{Activation as MlpActivation, Kernel, LayerSpec, Mlp, MlpError, Scratch};
@@ -1043,22 +1044,34 @@ impl Model {
         if lanes.len() == 1 {
             return self.roll_lane(&mut lanes[0], &shared, &mut xs[..m * hd], &mut returns[..m], 0);
         }
-        let share = self.lane_rows(lanes.len());
+        // Threads take blocks of rows as they come free, so a core slowed by something else
+        // does fewer of them; a block is one deadline chunk (at most a lane's capacity).
+        let block = self.chunk_rows.min(self.lane_rows(lanes.len()));
+        let blocks = m.div_ceil(block);
+        let next = AtomicUsize::new(0);
         let lane_ptr = Disjoint(lanes.as_mut_ptr());
         let (xs_ptr, ret_ptr) = (Disjoint(xs.as_mut_ptr()), Disjoint(returns.as_mut_ptr()));
         pool.run(&|w| {
-            let (first, end) = ((w * share).min(m), ((w + 1) * share).min(m));
-            // SAFETY: thread `w` alone touches lane `w` and the trajectories and returns of its
-            // candidates `first..end` (the shares are disjoint and within `m`); `run` returns
-            // only after every thread is done with them.
-            let (lane, x, ret) = unsafe {
-                (
-                    &mut *lane_ptr.get().add(w),
-                    std::slice::from_raw_parts_mut(xs_ptr.get().add(first * hd), (end - first) * hd),
-                    std::slice::from_raw_parts_mut(ret_ptr.get().add(first), end - first),
-                )
-            };
-            lane.finished = self.roll_lane(lane, &shared, x, ret, first);
+            // SAFETY: thread `w` alone touches lane `w`; `run` returns only after every
+            // thread is done with it.
+            let lane = unsafe { &mut *lane_ptr.get().add(w) };
+            lane.finished = true;
+            while lane.finished {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= blocks {
+                    break;
+                }
+                let (first, end) = (i * block, ((i + 1) * block).min(m));
+                // SAFETY: block `i` is taken by one thread only (the counter hands each index
+                // out once) and lies within `m`; `run` returns only after every thread is done.
+                let (x, ret) = unsafe {
+                    (
+                        std::slice::from_raw_parts_mut(xs_ptr.get().add(first * hd), (end - first) * hd),
+                        std::slice::from_raw_parts_mut(ret_ptr.get().add(first), end - first),
+                    )
+                };
+                lane.finished = self.roll_lane(lane, &shared, x, ret, first);
+            }
         });
         lanes.iter().all(|l| l.finished)
     }

@@ -480,6 +480,23 @@ fn main() -> Result<()> {
             );
         }
     }
+    // 7. The widest peak again: on a shared host it moves while the table runs (other
+    // tenants on the same physical core), and this row shows by how much.
+    if let Some(&(bits, Some(first))) = peaks.iter().rev().find(|p| p.1.is_some()) {
+        let again = peak::fma_peak_gflops(bits);
+        print_row(
+            &mut out,
+            &Row {
+                what: "FMA peak".into(),
+                by: format!("{bits}-bit FMA chains"),
+                config: "12 independent chains, again at the end of the run".into(),
+                gflops: again,
+                peak_share: again.map_or(String::new(), |g| format!("{:.0}%", 100.0 * g / first)),
+                detail: "of the peak measured at the start".into(),
+                ..Row::default()
+            },
+        );
+    }
     let note = "\nGFLOP/s of a plan: the multiply-adds of the plain algorithm (every policy forward over its whole \
                 30-frame input) × 2 / p50. gaitd factors the policy's first layer by frame and does less work in its \
                 warm start, so its plan figure is an equivalent rate.";
