@@ -633,3 +633,18 @@ pub fn train_value(
     let target = |e: usize, t: usize| ret.returns[e][t];
     regress("value", (&tr, &va), OBS_DIM, &input, &target, hidden, opts, ckpt)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_trained_slots_are_the_ones_the_planner_reads() {
+        let mut planner = [0.0; OBS_DIM];
+        for r in slot::PREDICTED {
+            planner[r].fill(1.0);
+        }
+        assert_eq!(physical_mask(), planner);
+        assert_eq!(physical_mask().iter().sum::<f32>() as usize, slot::PREDICTED_LEN);
+    }
+}
