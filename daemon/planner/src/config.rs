@@ -96,9 +96,9 @@ pub struct PlannerConfig {
     /// still end in time. The pieces are small, so the reserve is a few tenths of a ms.
     pub deadline_safety: f32,
     /// Planner threads: the calling (control) thread plus `threads − 1` workers, created and
-    /// pinned with the workspace, each rolling out an equal share of the samples. The plan is
-    /// the same for every value. 1 (default) on a 2-core machine, where the simulator or the
-    /// bridge owns the other core.
+    /// pinned with the workspace, taking blocks of the samples to roll out as they come free.
+    /// The plan is the same for every value. 1 (default) on a 2-core machine, where the
+    /// simulator or the bridge owns the other core.
     pub threads: usize,
     /// The CPU of each worker (`threads − 1` entries); empty: the online CPUs other than the
     /// control thread's, in turn.

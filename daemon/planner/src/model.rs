@@ -194,7 +194,8 @@ pub struct Workspace {
     clock: fn() -> u64,
 }
 
-/// One thread's rollout buffers, for its share of the samples, and its own cost estimates.
+/// One thread's rollout buffers, for the block of samples it works on, and its own cost
+/// estimates.
 struct Lane {
     /// Raw predicted observations `[rows][O]`.
     obs: Box<[f32]>,
@@ -678,7 +679,8 @@ impl Model {
         }
     }
 
-    /// Samples per planner thread: an equal share, rounded up to whole row tiles.
+    /// A lane's capacity in rows: an equal share of the samples, rounded up to whole row tiles
+    /// (one thread takes them all at once; with several, a block is at most this).
     fn lane_rows(&self, threads: usize) -> usize {
         let tile = self.kernel.row_tile();
         self.cfg.samples.div_ceil(threads).div_ceil(tile) * tile
@@ -1025,7 +1027,7 @@ impl Model {
     }
 
     /// One iteration's `M` trajectories, sampled and rolled out through every step and the
-    /// terminal value, each planner thread doing its own share of them on its own lane. Row
+    /// terminal value, the planner threads taking blocks of them, each on its own lane. Row
     /// `j`'s noise comes from its own stream (seeded from this iteration's draw and `j`) and
     /// every row is computed the same whichever thread and chunk it falls in, so the returns,
     /// and the plan, do not depend on the thread count. False when the deadline stopped any
