@@ -57,6 +57,19 @@ pub enum Clocking {
     Lockstep,
 }
 
+/// A field's check: `ok`, or an error naming the field, its value and the rule.
+fn check(ok: bool, field: &'static str, value: impl ToString, why: &'static str) -> Result<(), ConfigError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid {
+            field,
+            value: value.to_string(),
+            why,
+        })
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
@@ -65,6 +78,10 @@ pub struct Config {
     pub rate_hz: f64,
     /// Ticks without a fresh LowState after which the daemon commands damping.
     pub stale_ticks_to_damp: u32,
+    /// How long the state publisher must have been silent, ms, before another session may
+    /// take its place (a simulator restart); until then another publisher's states are
+    /// rejected as `foreign_session`.
+    pub session_takeover_ms: u32,
     /// Ticks of damping sent on shutdown before exiting.
     pub shutdown_damping_ticks: u32,
     /// Damping gain, N·m·s/rad, for damping commands.
@@ -103,8 +120,9 @@ impl Default for Config {
             clocking: Clocking::Realtime,
             rate_hz: 330.0,
             stale_ticks_to_damp: 2,
-            shutdown_damping_ticks: 10,
-            damping_kd: 3.0,
+            session_takeover_ms: (gaitd_host::SESSION_TAKEOVER_NS / 1_000_000) as u32,
+            shutdown_damping_ticks: gaitd_host::SHUTDOWN_DAMPING_TICKS,
+            damping_kd: gaitd_host::DAMPING_KD,
             robot_mass_kg: 12.74,
             stand: StandConfig::default(),
             mode: Mode::Stand,
@@ -229,22 +247,19 @@ impl Config {
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
-        fn check(
-            ok: bool,
-            field: &'static str,
-            value: impl ToString,
-            why: &'static str,
-        ) -> Result<(), ConfigError> {
-            if ok {
-                Ok(())
-            } else {
-                Err(ConfigError::Invalid {
-                    field,
-                    value: value.to_string(),
-                    why,
-                })
-            }
-        }
+        self.validate_loop()?;
+        self.stand.validate()?;
+        self.gait.validate()?;
+        gaitd_planner::PlannerConfig::from_section(&self.planner)
+            .map_err(|e| ConfigError::Planner(e.to_string()))?;
+        self.realtime
+            .validate()
+            .map_err(|(field, value, why)| ConfigError::Invalid { field, value, why })?;
+        Ok(())
+    }
+
+    /// The loop's own fields.
+    fn validate_loop(&self) -> Result<(), ConfigError> {
         check(
             self.rate_hz.is_finite() && (10.0..=2000.0).contains(&self.rate_hz),
             "rate_hz",
@@ -258,9 +273,13 @@ impl Config {
             "must be ≥ 1",
         )?;
         check(
-            self.damping_kd.is_finite()
-                && self.damping_kd > 0.0
-                && self.damping_kd <= gaitd_schema::go1::KD_MAX,
+            (1..=10_000).contains(&self.session_takeover_ms),
+            "session_takeover_ms",
+            self.session_takeover_ms,
+            "must be in 1..=10000",
+        )?;
+        check(
+            self.damping_kd.is_finite() && self.damping_kd > 0.0 && self.damping_kd <= gaitd_go1::KD_MAX,
             "damping_kd",
             self.damping_kd,
             "must be in (0, 50]",
@@ -271,10 +290,44 @@ impl Config {
             self.robot_mass_kg,
             "must be in 5..=30",
         )?;
-        let s = &self.stand;
+        check(
+            (self.plan_margin_us as u64) * 1000 < self.period_ns(),
+            "plan_margin_us",
+            self.plan_margin_us,
+            "must be shorter than the tick period",
+        )?;
+        Ok(())
+    }
+
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate_hz).round() as u64
+    }
+
+    /// What the controller host needs of this config (`record`: a lockstep recording).
+    pub fn host_config(&self, record: Option<std::path::PathBuf>) -> gaitd_host::HostConfig {
+        let period_ns = self.period_ns();
+        gaitd_host::HostConfig {
+            clocking: match self.clocking {
+                Clocking::Realtime => gaitd_host::Clocking::Realtime { period_ns },
+                Clocking::Lockstep => gaitd_host::Clocking::Lockstep,
+            },
+            period_ns,
+            damping_kd: self.damping_kd,
+            shutdown_damping_ticks: self.shutdown_damping_ticks,
+            session_stale_ns: self.session_takeover_ms as u64 * 1_000_000,
+            truth: false,
+            alloc_count_after_ticks: self.rate_hz as u64,
+            record,
+        }
+    }
+}
+
+impl StandConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let s = self;
         check(
             s.height_m.is_finite()
-                && crate::kinematics::stand_pose(s.height_m).is_some()
+                && gaitd_go1::kinematics::stand_pose(s.height_m).is_some()
                 && (0.15..=0.33).contains(&s.height_m),
             "stand.height_m",
             s.height_m,
@@ -287,13 +340,13 @@ impl Config {
             "must be in 0.2..=10",
         )?;
         check(
-            s.kp.is_finite() && s.kp > 0.0 && s.kp <= gaitd_schema::go1::KP_MAX,
+            s.kp.is_finite() && s.kp > 0.0 && s.kp <= gaitd_go1::KP_MAX,
             "stand.kp",
             s.kp,
             "must be in (0, 500]",
         )?;
         check(
-            s.kd.is_finite() && (0.0..=gaitd_schema::go1::KD_MAX).contains(&s.kd),
+            s.kd.is_finite() && (0.0..=gaitd_go1::KD_MAX).contains(&s.kd),
             "stand.kd",
             s.kd,
             "must be in [0, 50]",
@@ -304,13 +357,13 @@ impl Config {
             s.kp_start,
             "must be in [0, kp]",
         )?;
-        check(
-            (self.plan_margin_us as u64) * 1000 < self.period_ns(),
-            "plan_margin_us",
-            self.plan_margin_us,
-            "must be shorter than the tick period",
-        )?;
-        let g = &self.gait;
+        Ok(())
+    }
+}
+
+impl GaitConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let g = self;
         check(
             g.theta.iter().all(|t| t.is_finite() && (0.0..1.0).contains(t)),
             "gait.theta",
@@ -329,16 +382,7 @@ impl Config {
             g.duty,
             "must be in 0.1..=0.9",
         )?;
-        gaitd_planner::PlannerConfig::from_section(&self.planner)
-            .map_err(|e| ConfigError::Planner(e.to_string()))?;
-        self.realtime
-            .validate()
-            .map_err(|(field, value, why)| ConfigError::Invalid { field, value, why })?;
         Ok(())
-    }
-
-    pub fn period_ns(&self) -> u64 {
-        (1e9 / self.rate_hz).round() as u64
     }
 }
 

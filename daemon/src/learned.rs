@@ -173,8 +173,8 @@ impl Learned {
         let o = self.standing_observation();
         let spec = CalibrationSpec::for_period(period_ns, share);
         let pace = Pacing {
-            now: gaitd_ipc::monotonic_ns,
-            sleep_until: gaitd_ipc::sleep_until,
+            now: gaitd_rt::monotonic_ns,
+            sleep_until: gaitd_rt::sleep_until,
         };
         let cal = calibrate(&self.model, &o, &spec, pace)?;
         self.model = self.model.with_budget(cal.budget())?;

@@ -1,12 +1,9 @@
-//! gaitd, the real-time Go1 control daemon: reads LowState, runs the controller on a 330 Hz
-//! absolute-deadline timer (or once per state in lockstep), publishes LowCmd and telemetry.
+//! gaitd, the real-time Go1 control daemon: the safety state machine with the stand
+//! controller ([`controller`]), the learned controllers ([`learned`]) and the tick that joins
+//! them ([`tick::Gaitd`]), run by the controller host (`gaitd-host`) on a 330 Hz
+//! absolute-deadline timer or once per state in lockstep.
 
-pub mod alloc_count;
 pub mod config;
-pub mod control_loop;
 pub mod controller;
-pub mod kinematics;
 pub mod learned;
-pub mod observers;
-pub mod stats;
-pub mod timer;
+pub mod tick;

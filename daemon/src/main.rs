@@ -17,15 +17,16 @@ use std::time::Duration;
 
 use clap::Parser;
 use gaitd::config::{Clocking, Config, Mode};
-use gaitd::control_loop::{status_slot, ControlLoop, RunLimits};
-use gaitd::learned::Learned;
+use gaitd::learned::{BudgetSource, Learned};
+use gaitd::tick::Gaitd;
+use gaitd_host::{status_slot, Host, HostConfig, RunLimits};
 use gaitd_service::heartbeat::Heartbeat;
 use gaitd_service::supervisor::Liveness;
 use gaitd_service::{Supervisor, SupervisorOptions, Systemd};
 
 // Counts heap operations inside the control loop (reported in the summary and telemetry).
 #[global_allocator]
-static ALLOC: gaitd::alloc_count::CountingAlloc = gaitd::alloc_count::CountingAlloc;
+static ALLOC: gaitd_rt::alloc::CountingAlloc = gaitd_rt::alloc::CountingAlloc;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -76,6 +77,10 @@ struct Cli {
     /// exit. Opens no service.
     #[arg(long)]
     calibrate: bool,
+    /// Record every tick's inputs and command to this file for an offline replay through the
+    /// controller (lockstep only).
+    #[arg(long)]
+    record: Option<PathBuf>,
 }
 
 /// Forces the planner's kernel (auto, scalar, glam, avx2, avx512) where the config does not
@@ -92,15 +97,78 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     // The planner's worker threads count their heap operations with the loop's.
-    gaitd_planner::on_worker_start(|| gaitd::alloc_count::arm(true));
+    gaitd_planner::on_worker_start(|| gaitd_rt::alloc::arm(true));
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(Exit(code, msg)) => {
+            tracing::error!("{msg}");
+            ExitCode::from(code)
+        }
+    }
+}
+
+/// A failed run: the exit code and what to log.
+struct Exit(u8, String);
+
+fn exit(code: u8) -> impl Fn(String) -> Exit {
+    move |msg| Exit(code, msg)
+}
+
+fn run(cli: Cli) -> Result<(), Exit> {
+    let cfg = config_from(&cli).map_err(exit(2))?;
+    let learned = load_learned(&cfg).map_err(exit(2))?;
+    if cli.calibrate {
+        return calibrate_and_print(&cfg, learned);
+    }
+    let limits = run_limits(&cli).map_err(exit(2))?;
+    let shutdown = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&shutdown))
+            .map_err(|e| Exit(1, format!("cannot install signal handler: {e}")))?;
+    }
+    let prefix = cli.prefix.clone().unwrap_or_else(gaitd_ipc::prefix_from_env);
+    // Before any port exists: a second daemon must not publish a single command.
+    let _instance = gaitd_service::instance::acquire("gaitd", &prefix).map_err(|e| Exit(4, e.to_string()))?;
+    let ipc = gaitd_ipc::Ipc::new(&prefix, "gaitd").map_err(|e| Exit(3, e.to_string()))?;
+    let host_cfg: HostConfig = cfg.host_config(cli.record.clone());
+    let mut host =
+        Host::new(host_cfg, &ipc, Gaitd::new(cfg.clone(), learned)).map_err(|e| Exit(3, e.to_string()))?;
+    // Everything is allocated: lock memory and raise this (the loop's) thread. The supervisor
+    // thread spawned next puts itself back on the normal scheduler.
+    let rt = realtime_setup(&cfg)?;
+    let planner = prepare_planner(&mut host)?;
+    let mode = format!("{:?}", cfg.mode).to_lowercase();
+    let mut status = StatusLine::new(mode, planner.clone(), cfg.rate_hz, rt.summary());
+    let supervisor = Supervisor::spawn(
+        host.heartbeat(),
+        Arc::clone(&shutdown),
+        SupervisorOptions::from_env(),
+        Systemd,
+        move |hb, live| status.line(hb, live),
+    )
+    .map_err(|e| Exit(1, format!("cannot start the supervisor thread: {e}")))?;
+    tracing::info!(
+        prefix = %prefix,
+        clocking = ?cfg.clocking,
+        rate_hz = cfg.rate_hz,
+        stand_height_m = cfg.stand.height_m,
+        mode = ?cfg.mode,
+        planner = planner.as_deref().unwrap_or("none"),
+        realtime = %rt.summary(),
+        "gaitd running"
+    );
+    let result = host.run(&shutdown, limits);
+    supervisor.stop();
+    print!("{}", host.stats().summary());
+    result.map_err(|e| Exit(1, format!("loop failed: {e}")))?;
+    tracing::info!("stopped; damping sent");
+    Ok(())
+}
+
+/// The config file with the command line's overrides, validated.
+fn config_from(cli: &Cli) -> Result<Config, String> {
     let mut cfg = match &cli.config {
-        Some(p) => match Config::from_file(p) {
-            Ok(c) => c,
-            Err(e) => {
-                tracing::error!("{e}");
-                return ExitCode::from(2);
-            }
-        },
+        Some(p) => Config::from_file(p).map_err(|e| e.to_string())?,
         None => Config::default(),
     };
     if cli.lockstep {
@@ -124,115 +192,85 @@ fn main() -> ExitCode {
         cfg.planner.threads = Some(t);
     }
     if cfg.planner.kernel.is_none() {
-        if let Some(k) = std::env::var(KERNEL_ENV).ok().filter(|k| !k.is_empty()) {
-            cfg.planner.kernel = Some(k);
-        }
+        cfg.planner.kernel = std::env::var(KERNEL_ENV).ok().filter(|k| !k.is_empty());
     }
     if cli.calibrate && !matches!(cfg.mode, Mode::Mppi | Mode::Shadow) {
         // The ladder is the same whatever drives the robot: time it as mppi would plan.
         cfg.mode = Mode::Mppi;
     }
-    if let Err(e) = cfg.validate() {
-        tracing::error!("{e}");
-        return ExitCode::from(2);
+    if cli.record.is_some() && cfg.clocking != Clocking::Lockstep {
+        return Err("--record needs --lockstep (a disk write may wait; real time never does)".into());
     }
+    cfg.validate().map_err(|e| e.to_string())?;
     let env_weights = std::env::var_os(gaitd::config::WEIGHTS_ENV);
-    match cfg.resolve_default_weights(env_weights.as_deref()) {
-        Ok(true) => {
-            let dir = cfg.weights.as_deref().unwrap_or(std::path::Path::new("?"));
-            tracing::info!(
-                "weights: {} (the default: no --weights or weights = \"DIR\")",
-                dir.display()
-            );
-        }
-        Ok(false) => {}
-        Err(e) => {
-            tracing::error!("{e}");
-            return ExitCode::from(2);
-        }
+    if cfg
+        .resolve_default_weights(env_weights.as_deref())
+        .map_err(|e| e.to_string())?
+    {
+        let dir = cfg.weights.as_deref().unwrap_or(std::path::Path::new("?"));
+        tracing::info!(
+            "weights: {} (the default: no --weights or weights = \"DIR\")",
+            dir.display()
+        );
     }
-    let learned = match (&cfg.weights, cfg.mode.needs_weights()) {
-        (Some(dir), true) => {
-            let loaded = gaitd_weights::load(dir)
-                .map_err(|e| format!("cannot use weights {}: {e}", dir.display()))
-                .and_then(|d| Learned::new(&cfg, &d).map_err(|e| format!("weights {}: {e}", dir.display())));
-            match loaded {
-                Ok(l) => Some(l),
-                Err(e) => {
-                    tracing::error!("{e}");
-                    return ExitCode::from(2);
-                }
-            }
-        }
-        _ => None,
+    Ok(cfg)
+}
+
+/// The learned controller of the config's mode (None for `stand`).
+fn load_learned(cfg: &Config) -> Result<Option<Learned>, String> {
+    let (Some(dir), true) = (&cfg.weights, cfg.mode.needs_weights()) else {
+        return Ok(None);
     };
-    if cli.calibrate {
-        return calibrate_and_print(&cfg, learned);
-    }
+    let d = gaitd_weights::load(dir).map_err(|e| format!("cannot use weights {}: {e}", dir.display()))?;
+    let l = Learned::new(cfg, &d).map_err(|e| format!("weights {}: {e}", dir.display()))?;
+    Ok(Some(l))
+}
+
+fn run_limits(cli: &Cli) -> Result<RunLimits, String> {
     if let Some(d) = cli.duration {
         if !(d.is_finite() && d > 0.0) {
-            tracing::error!("--duration must be a positive number of seconds, got {d}");
-            return ExitCode::from(2);
+            return Err(format!(
+                "--duration must be a positive number of seconds, got {d}"
+            ));
         }
     }
-    let limits = RunLimits {
+    Ok(RunLimits {
         max_ticks: cli.max_ticks,
         max_duration: cli.duration.map(Duration::from_secs_f64),
-    };
+    })
+}
 
-    let shutdown = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        if let Err(e) = signal_hook::flag::register(sig, Arc::clone(&shutdown)) {
-            tracing::error!("cannot install signal handler: {e}");
-            return ExitCode::from(1);
-        }
-    }
-
-    let prefix = cli.prefix.unwrap_or_else(gaitd_ipc::prefix_from_env);
-    // Before any port exists: a second daemon must not publish a single command.
-    let _instance = match gaitd_service::instance::acquire("gaitd", &prefix) {
-        Ok(l) => l,
-        Err(e) => {
-            tracing::error!("{e}");
-            return ExitCode::from(4);
-        }
-    };
-    let ipc = match gaitd_ipc::Ipc::new(&prefix, "gaitd") {
-        Ok(i) => i,
-        Err(e) => {
-            tracing::error!("{e}");
-            return ExitCode::from(3);
-        }
-    };
-    let mut control = match ControlLoop::new(cfg.clone(), &ipc, learned) {
-        Ok(c) => c,
-        Err(e) => {
-            tracing::error!("{e}");
-            return ExitCode::from(3);
-        }
-    };
-    // Everything is allocated: lock memory and raise this (the loop's) thread. The supervisor
-    // thread spawned next puts itself back on the normal scheduler.
+/// The config's real-time set-up on this (the loop's) thread; an error if it is required and
+/// failed.
+fn realtime_setup(cfg: &Config) -> Result<gaitd_service::RealtimeReport, Exit> {
     let rt = gaitd_service::realtime::apply(&cfg.realtime);
     rt.log();
     if cfg.realtime.required && !rt.all_ok() {
         let failed: Vec<&str> = rt.failures().map(|s| s.what).collect();
-        tracing::error!(
-            "real-time set-up is required ([realtime] required = true) but {} failed",
-            failed.join(", ")
-        );
-        return ExitCode::from(5);
+        return Err(Exit(
+            5,
+            format!(
+                "real-time set-up is required ([realtime] required = true) but {} failed",
+                failed.join(", ")
+            ),
+        ));
     }
-    // On the control thread, at its priority and on its CPU, before the first tick (and so
-    // before READY; systemd's watchdog starts with READY).
-    let planner = match control.prepare_planner() {
-        Ok(p) => p,
-        Err(e) => {
-            tracing::error!("planner: {e}");
-            return ExitCode::from(2);
-        }
-    };
-    if let Some(gaitd::learned::BudgetSource::Calibrated(c)) = control.learned().map(|l| l.budget_source()) {
+    Ok(rt)
+}
+
+/// On the control thread, at its priority and on its CPU, before the first tick (and so
+/// before READY; systemd's watchdog starts with READY).
+fn prepare_planner(host: &mut Host<Gaitd>) -> Result<Option<String>, Exit> {
+    let mut t = *host.telemetry_mut();
+    let planner = host
+        .controller_mut()
+        .prepare_planner(&mut t)
+        .map_err(|e| Exit(2, format!("planner: {e}")))?;
+    *host.telemetry_mut() = t;
+    if let Some(d) = &planner {
+        host.stats_mut().planner = d.clone();
+    }
+    if let Some(BudgetSource::Calibrated(c)) = host.controller().learned().map(|l| l.budget_source()) {
         if c.verified {
             tracing::info!("planner budget: {}", c.summary());
         } else {
@@ -242,64 +280,18 @@ fn main() -> ExitCode {
             );
         }
     }
-    let mode = format!("{:?}", cfg.mode).to_lowercase();
-    let mut status = StatusLine::new(mode, planner.clone(), cfg.rate_hz, rt.summary());
-    let supervisor = match Supervisor::spawn(
-        control.heartbeat(),
-        Arc::clone(&shutdown),
-        SupervisorOptions::from_env(),
-        Systemd,
-        move |hb, live| status.line(hb, live),
-    ) {
-        Ok(s) => s,
-        Err(e) => {
-            tracing::error!("cannot start the supervisor thread: {e}");
-            return ExitCode::from(1);
-        }
-    };
-    tracing::info!(
-        prefix = %prefix,
-        clocking = ?cfg.clocking,
-        rate_hz = cfg.rate_hz,
-        stand_height_m = cfg.stand.height_m,
-        mode = ?cfg.mode,
-        planner = planner.as_deref().unwrap_or("none"),
-        realtime = %rt.summary(),
-        "gaitd running"
-    );
-    let result = control.run(&shutdown, limits);
-    supervisor.stop();
-    print!("{}", control.stats().summary());
-    match result {
-        Ok(()) => {
-            tracing::info!("stopped; damping sent");
-            ExitCode::SUCCESS
-        }
-        Err(e) => {
-            tracing::error!("loop failed: {e}");
-            ExitCode::from(1)
-        }
-    }
+    Ok(planner)
 }
 
 /// `gaitd --calibrate`: the real-time set-up of the config, the calibration, the ladder.
-fn calibrate_and_print(cfg: &Config, learned: Option<Learned>) -> ExitCode {
+fn calibrate_and_print(cfg: &Config, learned: Option<Learned>) -> Result<(), Exit> {
     // The config check made --calibrate's planning mode require weights.
-    let Some(mut l) = learned else {
-        tracing::error!("--calibrate needs a weights directory (--weights DIR)");
-        return ExitCode::from(2);
-    };
-    let rt = gaitd_service::realtime::apply(&cfg.realtime);
-    rt.log();
-    if cfg.realtime.required && !rt.all_ok() {
-        tracing::error!("real-time set-up is required ([realtime] required = true) but failed");
-        return ExitCode::from(5);
-    }
-    if let Err(e) = l.calibrate(cfg.period_ns(), cfg.planner.calibration_share()) {
-        tracing::error!("calibration: {e}");
-        return ExitCode::from(2);
-    }
-    if let gaitd::learned::BudgetSource::Calibrated(c) = l.budget_source() {
+    let mut l =
+        learned.ok_or_else(|| Exit(2, "--calibrate needs a weights directory (--weights DIR)".into()))?;
+    let rt = realtime_setup(cfg)?;
+    l.calibrate(cfg.period_ns(), cfg.planner.calibration_share())
+        .map_err(|e| Exit(2, format!("calibration: {e}")))?;
+    if let BudgetSource::Calibrated(c) = l.budget_source() {
         println!(
             "{} at {} Hz ({:.0} % of the {:.3} ms period); real time: {}",
             l.describe(),
@@ -310,7 +302,7 @@ fn calibrate_and_print(cfg: &Config, learned: Option<Learned>) -> ExitCode {
         );
         print!("{}", c.table());
     }
-    ExitCode::SUCCESS
+    Ok(())
 }
 
 /// The STATUS line systemd shows (`systemctl status gaitd`), made by the supervisor thread.

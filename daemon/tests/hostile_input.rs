@@ -98,6 +98,7 @@ fn random_states_never_panic_and_commands_stay_valid() {
             state: last_good.as_ref(),
             stale_ticks: stale,
             operator_mode: mode,
+            can_walk: false,
         };
         controller.tick(&input, &mut cmd);
         cmd.validate()

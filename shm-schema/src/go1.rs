@@ -1,7 +1,7 @@
 //! Go1 physical limits: the one place in the project that holds them (facts: Unitree's published
 //! joint ranges, torque and speed limits). Per joint in Unitree order within a leg: hip, thigh, calf.
 
-use crate::messages::NUM_JOINTS;
+use crate::messages::{NUM_JOINTS, NUM_LEGS};
 
 /// (min, max) position per joint type, rad.
 pub const HIP_RANGE: (f32, f32) = (-0.863, 0.863);
@@ -28,7 +28,7 @@ pub const TORQUE_LIMIT: [f32; NUM_JOINTS] = per_joint(HIP_TORQUE, THIGH_TORQUE, 
 pub const SPEED_LIMIT: [f32; NUM_JOINTS] = per_joint(HIP_SPEED, THIGH_SPEED, CALF_SPEED);
 
 /// Hip joint origins in the trunk frame, m, Unitree leg order (FR, FL, RR, RL).
-pub const HIP_OFFSETS: [[f32; 3]; 4] = [
+pub const HIP_OFFSETS: [[f32; 3]; NUM_LEGS] = [
     [0.1881, -0.04675, 0.0],
     [0.1881, 0.04675, 0.0],
     [-0.1881, -0.04675, 0.0],

@@ -39,39 +39,45 @@ impl MessageLayout {
     }
 }
 
-const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
-const FNV_PRIME: u64 = 0x0000_0100_0000_01b3;
+/// The FNV-1a 64-bit offset basis: the hash of no bytes, where every [`fnv1a`] chain starts.
+pub const FNV1A_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+/// The FNV-1a 64-bit prime.
+pub const FNV1A_PRIME: u64 = 0x0000_0100_0000_01b3;
 
-const fn fnv_bytes(mut h: u64, bytes: &[u8]) -> u64 {
+/// FNV-1a 64: folds `bytes` into the running hash `h` (start a chain from [`FNV1A_OFFSET`]).
+/// The one FNV-1a of the project: the schema layout hash and the weights' observation layout
+/// hash are both built from it.
+pub const fn fnv1a(mut h: u64, bytes: &[u8]) -> u64 {
     let mut i = 0;
     while i < bytes.len() {
         h ^= bytes[i] as u64;
-        h = h.wrapping_mul(FNV_PRIME);
+        h = h.wrapping_mul(FNV1A_PRIME);
         i += 1;
     }
     h
 }
 
-const fn fnv_u64(h: u64, v: u64) -> u64 {
-    fnv_bytes(h, &v.to_le_bytes())
+/// [`fnv1a`] over `v`'s eight little-endian bytes.
+pub const fn fnv1a_u64(h: u64, v: u64) -> u64 {
+    fnv1a(h, &v.to_le_bytes())
 }
 
 /// FNV-1a over a list of message layouts (names, sizes, alignments, every field).
 pub const fn hash_layouts(layouts: &[MessageLayout]) -> u64 {
-    let mut h = FNV_OFFSET;
+    let mut h = FNV1A_OFFSET;
     let mut m = 0;
     while m < layouts.len() {
         let l = &layouts[m];
-        h = fnv_bytes(h, l.name.as_bytes());
-        h = fnv_u64(h, l.size as u64);
-        h = fnv_u64(h, l.align as u64);
+        h = fnv1a(h, l.name.as_bytes());
+        h = fnv1a_u64(h, l.size as u64);
+        h = fnv1a_u64(h, l.align as u64);
         let mut f = 0;
         while f < l.fields.len() {
             let fd = &l.fields[f];
-            h = fnv_bytes(h, fd.name.as_bytes());
-            h = fnv_bytes(h, fd.ty.as_bytes());
-            h = fnv_u64(h, fd.offset as u64);
-            h = fnv_u64(h, fd.size as u64);
+            h = fnv1a(h, fd.name.as_bytes());
+            h = fnv1a(h, fd.ty.as_bytes());
+            h = fnv1a_u64(h, fd.offset as u64);
+            h = fnv1a_u64(h, fd.size as u64);
             f += 1;
         }
         m += 1;
@@ -123,6 +129,23 @@ mod tests {
     use crate::messages::*;
 
     #[test]
+    fn fnv1a_matches_the_reference_vectors() {
+        // 64-bit FNV-1a test vectors of the FNV reference implementation.
+        assert_eq!(fnv1a(FNV1A_OFFSET, b""), 0xcbf2_9ce4_8422_2325);
+        assert_eq!(fnv1a(FNV1A_OFFSET, b"a"), 0xaf63_dc4c_8601_ec8c);
+        assert_eq!(fnv1a(FNV1A_OFFSET, b"foobar"), 0x8594_4171_f739_67e8);
+        // A chain is the hash of the concatenation.
+        assert_eq!(
+            fnv1a(fnv1a(FNV1A_OFFSET, b"foo"), b"bar"),
+            fnv1a(FNV1A_OFFSET, b"foobar")
+        );
+        assert_eq!(
+            fnv1a_u64(FNV1A_OFFSET, 7),
+            fnv1a(FNV1A_OFFSET, &[7, 0, 0, 0, 0, 0, 0, 0])
+        );
+    }
+
+    #[test]
     fn every_message_is_dense_and_8_aligned() {
         for l in ALL_LAYOUTS.iter() {
             assert!(l.is_dense(), "{} has implicit padding: {:?}", l.name, l.fields);
@@ -139,7 +162,7 @@ mod tests {
         assert_eq!(core::mem::size_of::<LowCmd>(), 304);
         assert_eq!(core::mem::size_of::<OperatorCmd>(), 80);
         assert_eq!(core::mem::size_of::<SimTruth>(), 200);
-        assert_eq!(core::mem::size_of::<Telemetry>(), 272);
+        assert_eq!(core::mem::size_of::<Telemetry>(), 280);
     }
 
     #[test]
@@ -150,7 +173,7 @@ mod tests {
         );
     }
 
-    const PINNED_LAYOUT_HASH: u64 = 0xffe6_869a_3c18_ade6;
+    const PINNED_LAYOUT_HASH: u64 = 0xb56c_573a_ae09_afcc;
 
     #[test]
     fn hash_sees_renames_reorders_and_retypes() {

@@ -21,4 +21,5 @@ pub use messages::*;
 pub use validate::{Reject, RejectCounts, RejectReason, SeqTracker, Validate};
 
 /// Bumped whenever a message changes meaning or layout.
-pub const SCHEMA_VERSION: u32 = 3;
+/// 4: the `foreign_session` reject reason (Telemetry's `rejects` grew to 9, plus `_pad`).
+pub const SCHEMA_VERSION: u32 = 4;

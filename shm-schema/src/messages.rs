@@ -167,8 +167,24 @@ pub mod controller_state {
     pub const WALKING: u32 = 5;
 }
 
+/// Why a tick did not use a fresh plan ([`Telemetry::plan_fallback`]).
+pub mod plan_fallback {
+    pub const NONE: u32 = 0;
+    /// The planner's next iteration would have missed the deadline.
+    pub const DEADLINE: u32 = 1;
+    /// No candidate had a finite return.
+    pub const INVALID_RETURNS: u32 = 2;
+    /// The observation had a non-finite value.
+    pub const INVALID_INPUT: u32 = 3;
+    /// A model-predictive controller's solver failed (the expert holds its last solution).
+    pub const SOLVER_FAILED: u32 = 4;
+}
+
 /// Number of counters in [`Telemetry::rejects`], one per [`crate::RejectReason`].
-pub const NUM_REJECT_REASONS: usize = 8;
+pub const NUM_REJECT_REASONS: usize = 9;
+/// `u32`s of [`Telemetry::_pad`]: the counters plus this padding fill whole 8-byte words, so
+/// the fields after them stay aligned whatever the number of reasons.
+pub const REJECTS_PAD: usize = NUM_REJECT_REASONS % 2;
 
 message! {
     /// Daemon → profilers: one per control tick, published without blocking the loop.
@@ -195,6 +211,8 @@ message! {
         pub stale_state_ticks: u64,
         /// Rejected incoming messages per [`crate::RejectReason`].
         pub rejects: [u32; NUM_REJECT_REASONS],
+        /// Zero: pads `rejects` to whole 8-byte words ([`REJECTS_PAD`]).
+        pub _pad: [u32; REJECTS_PAD],
         /// [`controller_state`].
         pub controller_state: u32,
         /// Planner iterations run this tick.
@@ -205,11 +223,12 @@ message! {
         /// Planner: best return and the return of the chosen plan.
         pub plan_best_return: f32,
         pub plan_mean_return: f32,
-        /// Why this tick used the warm-start action: 0 it did not, 1 the plan would have
-        /// missed its deadline, 2 no finite return, 3 a non-finite observation.
+        /// Why this tick used a fallback instead of a fresh plan ([`plan_fallback`]): 0 it did
+        /// not, 1 the plan would have missed its deadline, 2 no finite return, 3 a non-finite
+        /// observation, 4 the expert's MPC solver failed.
         pub plan_fallback: u32,
-        /// Heap allocations and frees made inside the loop since it started (0 is the
-        /// contract; counted by the daemon's allocator).
+        /// Heap allocations made inside the loop since counting started (0 is the contract;
+        /// counted by the loop's allocator; the summary also reports the frees).
         pub loop_allocations: u32,
         /// The planner's action this tick (the weights' action space), also in shadow mode
         /// where the stand controller's command is the one sent.
@@ -357,6 +376,7 @@ mod zeroed {
             missed_deadlines: 0,
             stale_state_ticks: 0,
             rejects: [0; NUM_REJECT_REASONS],
+            _pad: [0; REJECTS_PAD],
             controller_state: 0,
             plan_iterations: 0,
             gait: [0.0; 3],

@@ -1,5 +1,6 @@
 //! Validation of received messages: header (version, layout, kind), every value finite and in
-//! its physical range, and sequence progress. Each failure is a typed [`Reject`] with a
+//! its physical range, sequence progress, and who may start a new session (see
+//! [`SeqTracker`]). Each failure is a typed [`Reject`] with a
 //! [`RejectReason`] code the receiver counts; nothing here panics.
 
 use crate::go1;
@@ -18,6 +19,8 @@ pub enum RejectReason {
     StaleSequence = 5,
     RepeatedSequence = 6,
     BadEnum = 7,
+    /// A new session while the current one is live (see [`SeqTracker`]).
+    ForeignSession = 8,
 }
 
 impl RejectReason {
@@ -30,6 +33,7 @@ impl RejectReason {
         RejectReason::StaleSequence,
         RejectReason::RepeatedSequence,
         RejectReason::BadEnum,
+        RejectReason::ForeignSession,
     ];
     pub const fn name(self) -> &'static str {
         match self {
@@ -41,6 +45,7 @@ impl RejectReason {
             RejectReason::StaleSequence => "stale_sequence",
             RejectReason::RepeatedSequence => "repeated_sequence",
             RejectReason::BadEnum => "bad_enum",
+            RejectReason::ForeignSession => "foreign_session",
         }
     }
 }
@@ -108,6 +113,13 @@ pub enum Reject {
         index: usize,
         value: u32,
     },
+    /// A new session (another publisher, or a restart of the current one) while the current
+    /// session is live: the receiver said it was heard recently
+    /// ([`SeqTracker::set_current_live`]), so a second publisher cannot take over.
+    ForeignSession {
+        got: u64,
+        current: u64,
+    },
 }
 
 impl Reject {
@@ -121,6 +133,7 @@ impl Reject {
             Reject::StaleSequence { .. } => RejectReason::StaleSequence,
             Reject::RepeatedSequence { .. } => RejectReason::RepeatedSequence,
             Reject::BadEnum { .. } => RejectReason::BadEnum,
+            Reject::ForeignSession { .. } => RejectReason::ForeignSession,
         }
     }
 }
@@ -153,6 +166,9 @@ impl core::fmt::Display for Reject {
             Reject::RepeatedSequence { seq } => write!(f, "sequence {seq} repeated"),
             Reject::BadEnum { field, index, value } => {
                 write!(f, "{field}[{index}] = {value} is not a valid value")
+            }
+            Reject::ForeignSession { got, current } => {
+                write!(f, "session {got:#018x} while session {current:#018x} is live")
             }
         }
     }
@@ -402,20 +418,59 @@ pub enum SeqEvent {
 }
 
 /// Sequence progress per publisher: strictly increasing within a session.
+///
+/// # Who may start a new session
+///
+/// A message of another session than the current one (the last accepted message's) means a
+/// restarted publisher, or a second publisher on the same service. The tracker cannot tell
+/// them apart; the receiver can, by time: it says each tick whether the current session is
+/// still live ([`SeqTracker::set_current_live`], "heard recently" by the receiver's own
+/// standard). While it is live, another session is refused ([`Reject::ForeignSession`]) and
+/// the current one continues; once it is not, the next valid message of a new session is
+/// accepted ([`SeqEvent::NewSession`]) and becomes the current one. The flag starts false and
+/// a receiver that never sets it accepts every new session at once (a restart is always
+/// followed).
+///
+/// The flag is the receiver's alone: the tracker does not change it, not even when it accepts
+/// a new session, so the receiver should set it before each batch of messages.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct SeqTracker {
     last: Option<(u64, u64)>,
+    current_live: bool,
 }
 
 impl SeqTracker {
     pub const fn new() -> Self {
-        SeqTracker { last: None }
+        SeqTracker {
+            last: None,
+            current_live: false,
+        }
     }
 
-    /// Accepts `h` if its sequence number moves forward; records it on success.
+    /// Whether the current session was heard recently (the receiver decides what recently
+    /// means). True: a message of another session is rejected as [`Reject::ForeignSession`];
+    /// false (the default): it is accepted as a restart.
+    pub fn set_current_live(&mut self, live: bool) {
+        self.current_live = live;
+    }
+
+    /// The flag [`SeqTracker::set_current_live`] set last.
+    pub fn current_live(&self) -> bool {
+        self.current_live
+    }
+
+    /// Accepts `h` if its sequence number moves forward within the current session, or if it
+    /// starts a new session while the current one is not live; records it on success (a
+    /// rejected header leaves the tracker as it was).
     pub fn check(&mut self, h: &Header) -> Result<SeqEvent, Reject> {
         let event = match self.last {
             None => SeqEvent::InOrder,
+            Some((current, _)) if current != h.session && self.current_live => {
+                return Err(Reject::ForeignSession {
+                    got: h.session,
+                    current,
+                })
+            }
             Some((session, _)) if session != h.session => SeqEvent::NewSession,
             Some((_, last)) if h.seq == last => return Err(Reject::RepeatedSequence { seq: h.seq }),
             Some((_, last)) if h.seq < last => return Err(Reject::StaleSequence { got: h.seq, last }),
@@ -433,12 +488,15 @@ impl SeqTracker {
         self.last
     }
 
+    /// Forgets the current session (the liveness flag stays as the receiver set it): the next
+    /// valid message is accepted whatever its session.
     pub fn reset(&mut self) {
         self.last = None;
     }
 }
 
-/// Validates content, then sequence progress: the full acceptance test for a received message.
+/// Validates content, then sequence progress (and who may start a new session, see
+/// [`SeqTracker`]): the full acceptance test for a received message.
 pub fn accept<M: Message + Validate>(msg: &M, seq: &mut SeqTracker) -> Result<SeqEvent, Reject> {
     msg.validate()?;
     seq.check(msg.header())
@@ -585,6 +643,106 @@ mod tests {
         h.seq = 0;
         assert_eq!(t.check(&h), Ok(SeqEvent::NewSession));
         assert_eq!(t.last(), Some((2, 0)));
+    }
+
+    #[test]
+    fn a_second_session_is_refused_while_the_current_one_is_live() {
+        extern crate std;
+        use std::string::ToString;
+        let mut t = SeqTracker::new();
+        assert!(!t.current_live(), "off by default");
+        let mut counts = [0u32; NUM_REJECT_REASONS];
+        let mut a = state(); // session 7
+        a.header.seq = 1;
+        assert_eq!(accept(&a, &mut t), Ok(SeqEvent::InOrder));
+        t.set_current_live(true);
+        assert!(t.current_live());
+        // Another publisher's valid state, whatever its sequence number: refused and counted.
+        let mut b = state();
+        b.header.session = 9;
+        for seq in [0, 1, 2, 100] {
+            b.header.seq = seq;
+            let r = accept(&b, &mut t).unwrap_err();
+            assert_eq!(r, Reject::ForeignSession { got: 9, current: 7 });
+            counts[r.reason() as usize] += 1;
+        }
+        assert_eq!(RejectCounts(&counts).to_string(), "foreign_session 4");
+        assert_eq!(
+            t.last(),
+            Some((7, 1)),
+            "a refused session leaves the tracker alone"
+        );
+        // Content is still checked first: a bad message of another session keeps its reason.
+        let mut bad = b;
+        bad.dq[0] = f32::NAN;
+        assert_eq!(
+            accept(&bad, &mut t).unwrap_err().reason(),
+            RejectReason::NonFinite
+        );
+        // The current session continues undisturbed.
+        a.header.seq = 2;
+        assert_eq!(accept(&a, &mut t), Ok(SeqEvent::InOrder));
+        a.header.seq = 5;
+        assert_eq!(accept(&a, &mut t), Ok(SeqEvent::Gap { missed: 2 }));
+        a.header.seq = 5;
+        assert_eq!(accept(&a, &mut t), Err(Reject::RepeatedSequence { seq: 5 }));
+
+        // The current session went quiet: the newcomer is a restart and becomes current.
+        t.set_current_live(false);
+        b.header.seq = 3;
+        assert_eq!(accept(&b, &mut t), Ok(SeqEvent::NewSession));
+        assert_eq!(t.last(), Some((9, 3)));
+        assert!(!t.current_live(), "only the receiver changes the flag");
+        // Once the new one is live, the old session is the foreign one.
+        t.set_current_live(true);
+        a.header.seq = 6;
+        assert_eq!(
+            accept(&a, &mut t),
+            Err(Reject::ForeignSession { got: 7, current: 9 })
+        );
+        b.header.seq = 4;
+        assert_eq!(accept(&b, &mut t), Ok(SeqEvent::InOrder));
+    }
+
+    #[test]
+    fn liveness_guards_only_an_existing_session() {
+        // The first message ever: there is no current session to protect.
+        let mut t = SeqTracker::new();
+        t.set_current_live(true);
+        let mut h = Header::new(MessageKind::LowState, 1);
+        h.seq = 8;
+        assert_eq!(t.check(&h), Ok(SeqEvent::InOrder));
+        // After a reset neither.
+        t.reset();
+        h.session = 2;
+        assert_eq!(t.check(&h), Ok(SeqEvent::InOrder));
+        assert!(t.current_live(), "reset keeps the receiver's flag");
+        // A tracker whose receiver never sets the flag follows every restart at once.
+        let mut t = SeqTracker::default();
+        for session in 1..5 {
+            h.session = session;
+            let expected = if session == 1 {
+                SeqEvent::InOrder
+            } else {
+                SeqEvent::NewSession
+            };
+            assert_eq!(t.check(&h), Ok(expected));
+        }
+    }
+
+    #[test]
+    fn a_foreign_session_reject_names_both_sessions() {
+        extern crate std;
+        use std::string::ToString;
+        let r = Reject::ForeignSession {
+            got: 0xab,
+            current: 0xcd,
+        };
+        assert_eq!(r.reason().name(), "foreign_session");
+        assert_eq!(
+            r.to_string(),
+            "session 0x00000000000000ab while session 0x00000000000000cd is live"
+        );
     }
 
     #[test]

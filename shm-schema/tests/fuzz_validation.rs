@@ -535,6 +535,13 @@ proptest! {
         next.header.session = 2;
         next.header.seq = 0;
         prop_assert_eq!(accept(&next, &mut t), Ok(SeqEvent::NewSession));
+        // While that one is live, a second publisher's session is refused and changes nothing.
+        t.set_current_live(true);
+        let mut other = next;
+        other.header.session = 3;
+        other.header.seq = seq;
+        prop_assert_eq!(accept(&other, &mut t), Err(Reject::ForeignSession { got: 3, current: 2 }));
+        prop_assert_eq!(t.last(), Some((2, 0)));
     }
 
     #[test]

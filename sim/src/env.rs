@@ -118,7 +118,9 @@ impl Go1Env {
     /// Back to the initial pose, perturbed by `seed`.
     pub fn reset_with_seed(&mut self, seed: u64) {
         let m = self.model.clone();
-        // SAFETY: valid model and data of the same layout.
+        // SAFETY: `self.data` was made from this very model (`MjData::new(model.mj_arc())`), so
+        // its buffers match the model's sizes; both pointers are live for the call, and
+        // mj_resetData writes only into the data (it is exclusively borrowed here).
         unsafe { mujoco_c::mj_resetData(m.mj().ffi(), self.data.ffi_mut()) };
         self.clear_episode();
 
@@ -132,7 +134,7 @@ impl Go1Env {
         {
             let qpos = self.data.qpos_mut();
             for j in 0..NUM_JOINTS {
-                let u = (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
+                let u = gaitd_rt::sample::unit_f64(rng.next_u64());
                 let q = pose[j] + INITIAL_JOINT_NOISE * (2.0 * u - 1.0);
                 let [lo, hi] = ranges[j];
                 qpos[m.joint_qpos_addr()[j]] = q.clamp(lo + 0.01, hi - 0.01);
@@ -155,7 +157,8 @@ impl Go1Env {
                 self.step_substep();
             }
             self.clear_episode();
-            // SAFETY: scalar write into our own mjData.
+            // SAFETY: a plain scalar field of our exclusively borrowed mjData; no size, pointer
+            // or derived value depends on the clock.
             unsafe { self.data.ffi_mut().time = 0.0 };
         }
         self.data.forward();
@@ -322,9 +325,6 @@ impl Go1Env {
     pub fn fallen(&self) -> bool {
         self.fallen
     }
-    pub fn config(&self) -> &EnvConfig {
-        &self.cfg
-    }
     pub fn model(&self) -> &Arc<Go1Model> {
         &self.model
     }
@@ -386,7 +386,9 @@ impl Go1Env {
             };
             let mut f = [0.0; 6];
             if c.efc_address >= 0 {
-                // SAFETY: valid model and data, contact index in range.
+                // SAFETY: model and data are live and belong together (see `reset_with_seed`);
+                // `i` indexes `self.data.contact()`, so it is below ncon; `f` is the 6-element
+                // array the signature names, the only memory mj_contactForce writes.
                 unsafe {
                     mujoco_c::mj_contactForce(self.model.mj().ffi(), self.data.ffi(), i as i32, &mut f)
                 };

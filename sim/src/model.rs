@@ -300,8 +300,10 @@ impl Go1Model {
             })
             .collect();
 
-        // SAFETY: only option values, per-geom parameters and the trunk's inertial values are
-        // written; mj_setConst then recomputes every derived constant.
+        // SAFETY: `ffi_mut` asks that MuJoCo's invariants survive the writes: only two scalar
+        // options are written (the timestep, a positive finite value validated with the
+        // params, and one more disable flag), neither a size nor an address, and MuJoCo reads
+        // both afresh at every step. `mj` is exclusively borrowed, so nothing reads meanwhile.
         unsafe {
             let m = mj.ffi_mut();
             m.opt.timestep = params.physics_dt();
@@ -481,7 +483,8 @@ fn add_point_mass(mj: &mut MjModel, body: usize, mass: f64) {
     let mut eigval = [0.0; 3];
     let mut eigvec = [0.0; 9];
     let mut quat = [1.0, 0.0, 0.0, 0.0];
-    // SAFETY: plain arrays of the sizes the C function expects.
+    // SAFETY: the four pointers are live local arrays of exactly the sizes the signature
+    // names (3, 9, 4 outputs, a 9-element input); mju_eig3 reads and writes only those.
     unsafe { mujoco_c::mju_eig3(&mut eigval, &mut eigvec, &mut quat, &inertia) };
 
     mj.body_mass_mut()[body] = m1;
@@ -494,7 +497,10 @@ fn add_point_mass(mj: &mut MjModel, body: usize, mass: f64) {
 /// Recomputes the model's derived constants (subtree masses, inverse weights, statistics)
 /// after masses, inertias or armatures changed.
 fn set_const(mj: &mut MjModel) {
-    // SAFETY: a temporary mjData for mj_setConst, freed right after.
+    // SAFETY: `m` is the live model, exclusively borrowed through `mj` for the whole block.
+    // mj_makeData allocates an mjData sized for it (null on failure, then nothing else runs);
+    // mj_setConst only recomputes the model's derived constants using that scratch data, and
+    // mj_deleteData frees it exactly once; no pointer to it outlives the block.
     unsafe {
         let m = mj.ffi_mut() as *mut mujoco_c::mjModel;
         let d = mujoco_c::mj_makeData(m);

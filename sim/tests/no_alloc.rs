@@ -2,40 +2,16 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-
 use common::*;
+use gaitd_rt::alloc::{arm, counts, CountingAlloc};
 use gaitd_schema::{LowState, Message, SimTruth};
 use gaitd_sim::*;
 
-struct Counting;
-
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc;
 
-// The only test in this binary, so no other thread allocates while counting.
+// The allocator counts only on the thread that armed it; this is also the only test in the
+// binary, so nothing else is armed meanwhile.
 #[test]
 fn step_fill_and_record_do_not_allocate() {
     let m = builtin();
@@ -52,7 +28,8 @@ fn step_fill_and_record_do_not_allocate() {
     // Warm up once outside the counted window.
     env.step_tick();
 
-    COUNTING.store(true, Ordering::SeqCst);
+    let before = counts();
+    arm(true);
     for tick in 0..1000u64 {
         let cmd = pd_command(&env.joint_q(), &stand, 100.0, 2.0, m.total_mass());
         env.set_command(&cmd);
@@ -68,9 +45,14 @@ fn step_fill_and_record_do_not_allocate() {
         env.fill_truth(&mut t);
         log.record(tick, &s, &cmd, &t).unwrap();
     }
-    COUNTING.store(false, Ordering::SeqCst);
+    arm(false);
+    let after = counts();
 
-    assert_eq!(ALLOCATIONS.load(Ordering::SeqCst), 0);
+    let (allocs, frees) = (after.0 - before.0, after.1 - before.1);
+    assert_eq!(
+        allocs, 0,
+        "1000 ticks made {allocs} allocations (and {frees} frees)"
+    );
     assert!(env.time() > 3.0 && t.energy_j > 1.0, "the loop did real work");
     assert_eq!(log.rows(), 1000);
     log.finish().unwrap();

@@ -88,6 +88,25 @@ pub fn scenario(name: &str) -> String {
         .to_string()
 }
 
+/// The simulator in real time on `stand.toml` for `duration` s on `prefix`, logging to `log`
+/// when given.
+pub fn stand_sim(prefix: &str, duration: &str, log: Option<&Path>) -> Proc {
+    let scenario_path = scenario("stand.toml");
+    let log_s = log.map(|l| l.display().to_string());
+    let mut args = vec![
+        "--prefix",
+        prefix,
+        "--scenario",
+        &scenario_path,
+        "--duration",
+        duration,
+    ];
+    if let Some(l) = &log_s {
+        args.extend(["--log", l.as_str()]);
+    }
+    Proc::spawn("gaitd-sim", &args)
+}
+
 /// The simulator and the daemon in lockstep, the simulator on `scenario_file` with `sim_args`,
 /// the daemon with `daemon_args` (and never `$GAITD_WEIGHTS`, so a test names its weights or
 /// gets the default) for `ticks` ticks; both outputs once the simulator is stopped too.

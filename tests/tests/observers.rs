@@ -5,7 +5,7 @@
 
 use std::time::{Duration, Instant};
 
-use gaitd_e2e::{scenario, unique_prefix, Proc};
+use gaitd_e2e::{stand_sim, unique_prefix, Proc};
 use gaitd_ipc::Ipc;
 use gaitd_schema::{Telemetry, Validate};
 
@@ -31,17 +31,7 @@ fn telemetry_subscribers_attaching_and_leaving_100_times_make_the_loop_allocate_
     let _serial = gaitd_e2e::exclusive();
     let prefix = unique_prefix("observers");
     let daemon = Proc::spawn("gaitd", &["--prefix", &prefix, "--duration", "14"]);
-    let sim = Proc::spawn(
-        "gaitd-sim",
-        &[
-            "--prefix",
-            &prefix,
-            "--scenario",
-            &scenario("stand.toml"),
-            "--duration",
-            "17",
-        ],
-    );
+    let sim = stand_sim(&prefix, "17", None);
     // One observer that stays, to see when the daemon's allocation count is armed: one
     // second (rate_hz ticks) after its first state. Half a second more for margin.
     let watcher = Ipc::new(&prefix, "e2e-watcher").unwrap();

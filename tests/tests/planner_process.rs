@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use gaitd_e2e::{lockstep_pair, scenario, unique_prefix, Output, Proc, Scratch};
+use gaitd_e2e::{lockstep_pair, stand_sim, unique_prefix, Output, Proc, Scratch};
 
 fn random_weights(dir: &Path) {
     gaitd_weights::write_random(dir, 1, &gaitd_weights::PAPER_HIDDEN).unwrap();
@@ -171,17 +171,7 @@ fn a_realtime_daemon_calibrates_its_budget_and_reports_it_in_telemetry() {
             "5",
         ],
     );
-    let sim = Proc::spawn(
-        "gaitd-sim",
-        &[
-            "--prefix",
-            &prefix,
-            "--scenario",
-            &scenario("stand.toml"),
-            "--duration",
-            "12",
-        ],
-    );
+    let sim = stand_sim(&prefix, "12", None);
     let mut last = None;
     let end = std::time::Instant::now() + Duration::from_secs(30);
     while std::time::Instant::now() < end {

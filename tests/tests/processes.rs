@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use gaitd_e2e::{minimal_go1_mjcf, scenario, unique_prefix, Csv, Output, Proc, Scratch};
+use gaitd_e2e::{minimal_go1_mjcf, scenario, stand_sim, unique_prefix, Csv, Output, Proc, Scratch};
 
 /// Episode-log column of the trunk height (see sim/README.md).
 const TRUNK_Z: &str = "truth_base_pos_z";
@@ -155,7 +155,7 @@ fn the_daemon_rejects_and_counts_hostile_states_and_keeps_running() {
     let good = |seq: u64| {
         let mut s = LowState::empty(77);
         s.header.seq = seq;
-        s.header.stamp_ns = gaitd_ipc::monotonic_ns();
+        s.header.stamp_ns = gaitd_rt::monotonic_ns();
         for l in 0..4 {
             s.q[3 * l..3 * l + 3].copy_from_slice(&[0.0, 1.2, -2.7]);
         }
@@ -239,21 +239,9 @@ fn realtime_run(test: &str, duration: f64, stop: Option<(i32, f64)>) -> (Output,
     let dir = Scratch::new(test);
     let log = dir.path("episode.csv");
     let prefix = unique_prefix(test);
-    let (log_s, duration) = (log.display().to_string(), duration.to_string());
+    let duration = duration.to_string();
     let daemon = Proc::spawn("gaitd", &["--prefix", &prefix]);
-    let sim = Proc::spawn(
-        "gaitd-sim",
-        &[
-            "--prefix",
-            &prefix,
-            "--scenario",
-            &scenario("stand.toml"),
-            "--duration",
-            &duration,
-            "--log",
-            &log_s,
-        ],
-    );
+    let sim = stand_sim(&prefix, &duration, Some(&log));
     let (sim, daemon) = match stop {
         Some((signal, after_s)) => {
             std::thread::sleep(Duration::from_secs_f64(after_s));

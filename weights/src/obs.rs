@@ -5,17 +5,20 @@
 use core::f32::consts::TAU;
 use core::ops::Range;
 
+use gaitd_schema::layout::{fnv1a, FNV1A_OFFSET};
+/// Joints and legs of the robot: the wire schema's counts (Unitree order).
+pub use gaitd_schema::{NUM_JOINTS, NUM_LEGS};
+
 /// Floats in one observation frame.
 pub const OBS_DIM: usize = 73;
 /// Frames in the policy's input (oldest first).
 pub const HISTORY: usize = 30;
-pub const ACTION_DIM: usize = 12;
+/// One action per joint.
+pub const ACTION_DIM: usize = NUM_JOINTS;
 /// Walk These Ways gait vector (θ1, θ2, θ3).
 pub const GAIT_DIM: usize = 3;
 /// The estimated body-frame linear velocity (vx, vy, vz).
 pub const LIN_VEL_DIM: usize = 3;
-pub const NUM_JOINTS: usize = 12;
-pub const NUM_LEGS: usize = 4;
 
 /// One named slice of the observation frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -112,25 +115,17 @@ pub mod slot {
         (PREDICTED[0].end - PREDICTED[0].start) + (PREDICTED[1].end - PREDICTED[1].start);
 }
 
-/// FNV-1a 64 over each field's name bytes and size (u32 LE), then `history` (u32 LE).
+/// FNV-1a 64 ([`gaitd_schema::layout::fnv1a`]) over each field's name bytes and size (u32 LE),
+/// then `history` (u32 LE).
 pub const fn layout_hash(fields: &[ObsField], history: usize) -> u64 {
-    const fn eat(mut h: u64, bytes: &[u8]) -> u64 {
-        let mut i = 0;
-        while i < bytes.len() {
-            h ^= bytes[i] as u64;
-            h = h.wrapping_mul(0x0000_0100_0000_01b3);
-            i += 1;
-        }
-        h
-    }
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut h = FNV1A_OFFSET;
     let mut i = 0;
     while i < fields.len() {
-        h = eat(h, fields[i].name.as_bytes());
-        h = eat(h, &(fields[i].size as u32).to_le_bytes());
+        h = fnv1a(h, fields[i].name.as_bytes());
+        h = fnv1a(h, &(fields[i].size as u32).to_le_bytes());
         i += 1;
     }
-    eat(h, &(history as u32).to_le_bytes())
+    fnv1a(h, &(history as u32).to_le_bytes())
 }
 
 /// The hash of this build's layout; weights record it and are refused when it differs.
@@ -244,6 +239,26 @@ pub fn set_clock(out: &mut [f32], clock_phase: f32, gait: [f32; GAIT_DIM]) {
     }
 }
 
+/// Grounds a frame the planner's dynamics predicts in a rollout: writes the slots the planner
+/// knows instead of predicting them (the dynamics predicts only [`slot::PREDICTED`]; command,
+/// frequency and duty stay as the rollout copied them from the real frame). With
+/// `gait = Some((clock_phase, g))`, before the dynamics reads the frame at a step: the gait
+/// slot ← `g` and the clock slots for `clock_phase` and `g` ([`set_clock`]). With
+/// `actions = Some((a, a_prev))`, after the dynamics advanced it: `action` ← `a` and
+/// `last_action` ← `a_prev`. Does not allocate; panics if `frame` is shorter than `OBS_DIM`
+/// or an action is not `ACTION_DIM` long.
+#[inline]
+pub fn ground(frame: &mut [f32], gait: Option<(f32, [f32; GAIT_DIM])>, actions: Option<(&[f32], &[f32])>) {
+    if let Some((clock_phase, g)) = gait {
+        frame[slot::GAIT].copy_from_slice(&g);
+        set_clock(frame, clock_phase, g);
+    }
+    if let Some((a, a_prev)) = actions {
+        frame[slot::ACTION].copy_from_slice(a);
+        frame[slot::LAST_ACTION].copy_from_slice(a_prev);
+    }
+}
+
 /// The range of the field called `name`, if there is one.
 pub fn field(name: &str) -> Option<Range<usize>> {
     FIELDS
@@ -256,7 +271,11 @@ pub fn field(name: &str) -> Option<Range<usize>> {
 mod tests {
     use super::*;
 
-    fn standing_inputs<'a>(q: &'a [f32; 12], zeros: &'a [f32; 12], quat: [f32; 4]) -> ObsInputs<'a> {
+    fn standing_inputs<'a>(
+        q: &'a [f32; NUM_JOINTS],
+        zeros: &'a [f32; NUM_JOINTS],
+        quat: [f32; 4],
+    ) -> ObsInputs<'a> {
         ObsInputs {
             q,
             dq: zeros,
@@ -330,8 +349,8 @@ mod tests {
 
     #[test]
     fn standing_robot_sees_gravity_straight_down() {
-        let q = [0.1; 12];
-        let zeros = [0.0; 12];
+        let q = [0.1; NUM_JOINTS];
+        let zeros = [0.0; NUM_JOINTS];
         let mut out = [f32::NAN; OBS_DIM];
         build(&mut out, &standing_inputs(&q, &zeros, [1.0, 0.0, 0.0, 0.0]));
         assert_eq!(&out[slot::PROJECTED_GRAVITY], &[0.0, 0.0, -1.0]);
@@ -377,8 +396,8 @@ mod tests {
 
     #[test]
     fn non_finite_inputs_give_finite_output() {
-        let q = [f32::NAN; 12];
-        let dq = [f32::INFINITY; 12];
+        let q = [f32::NAN; NUM_JOINTS];
+        let dq = [f32::INFINITY; NUM_JOINTS];
         let mut out = [0.0; OBS_DIM];
         let inp = ObsInputs {
             q: &q,
@@ -402,5 +421,42 @@ mod tests {
         let g = projected_gravity([f32::MAX, 0.0, 0.0, 0.0]);
         assert_eq!(g, [0.0, 0.0, -1.0]);
         assert_eq!(projected_gravity([0.0; 4]), [0.0, 0.0, -1.0]);
+    }
+
+    #[test]
+    fn grounding_writes_only_the_known_slots_it_is_given() {
+        let base: [f32; OBS_DIM] = core::array::from_fn(|i| i as f32 * 0.01 - 0.3);
+        let mut f = base;
+        ground(&mut f, None, None);
+        assert_eq!(f, base);
+        let g = [0.5, 0.25, 0.0];
+        ground(&mut f, Some((0.3, g)), None);
+        let mut clock = base;
+        set_clock(&mut clock, 0.3, g);
+        for i in 0..OBS_DIM {
+            let want = if slot::GAIT.contains(&i) {
+                g[i - slot::GAIT.start]
+            } else {
+                clock[i]
+            };
+            assert_eq!(f[i].to_bits(), want.to_bits(), "slot {i}");
+        }
+        let gaited = f;
+        ground(&mut f, None, Some((&[0.7; ACTION_DIM], &[-0.2; ACTION_DIM])));
+        for i in 0..OBS_DIM {
+            let want = if slot::ACTION.contains(&i) {
+                0.7
+            } else if slot::LAST_ACTION.contains(&i) {
+                -0.2
+            } else {
+                gaited[i]
+            };
+            assert_eq!(f[i], want, "slot {i}");
+        }
+        // What the dynamics predicts and what the real frame gives stay untouched.
+        let kept = [slot::COMMAND, slot::GAIT_FREQ, slot::GAIT_DUTY];
+        for i in slot::PREDICTED.into_iter().chain(kept).flatten() {
+            assert_eq!(f[i], base[i], "slot {i}");
+        }
     }
 }

@@ -108,7 +108,7 @@ fn random_network(rng: &mut Xoshiro256PlusPlus, role: Role, spec: &NetworkSpec) 
             let bound = (6.0 / (inputs + outputs) as f64).sqrt() * scale;
             let weight = (0..inputs * outputs)
                 .map(|_| {
-                    let u = (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
+                    let u = gaitd_rt::sample::unit_f64(rng.next_u64());
                     ((2.0 * u - 1.0) * bound) as f32
                 })
                 .collect();

@@ -20,9 +20,9 @@ fn main() {
         let mut parts: [Vec<u64>; 5] = Default::default();
         for i in 0..600 {
             let mut o = o0;
-            let t = gaitd_planner::monotonic_ns();
+            let t = gaitd_rt::monotonic_ns();
             m.push_observation(&mut ws, &mut o);
-            let pushed = gaitd_planner::monotonic_ns() - t;
+            let pushed = gaitd_rt::monotonic_ns() - t;
             let out = m.plan(
                 &mut ws,
                 &PlanInput {

@@ -218,7 +218,6 @@ impl Calibration {
 
     /// The whole ladder, one rung a line (`gaitd --calibrate`).
     pub fn table(&self) -> String {
-        let ms = |v: Option<u64>| v.map_or("–".to_string(), |ns| format!("{:.3}", ns as f64 * 1e-6));
         let mut s = String::new();
         let _ = writeln!(
             s,
@@ -246,31 +245,7 @@ impl Calibration {
             "max ms"
         );
         for (i, r) in self.rungs.iter().enumerate() {
-            let t = r.verify.or(r.probe);
-            let verified = r.verify.is_some();
-            let verdict = match r.verdict {
-                Verdict::Fits => "fits",
-                Verdict::Probed => "probed",
-                Verdict::TooSlow => "too slow",
-                Verdict::NotTimed => "not timed",
-            };
-            let _ = writeln!(
-                s,
-                "{:>4} {:>2} {:>4} {:>3} {:>6} {:>12} {:>6} {:>8} {:>8} {:>8} {:>8} {:>8}  {verdict}{}",
-                i,
-                r.budget.iterations,
-                r.budget.samples,
-                r.budget.policy_samples,
-                r.budget.elites,
-                r.sample_steps,
-                t.map_or(0, |t| t.plans),
-                ms(t.map(|t| t.p50_ns)),
-                ms(t.map(|t| t.p90_ns)),
-                ms(t.filter(|_| verified).map(|t| t.p99_ns)),
-                ms(t.filter(|_| verified).map(|t| t.p999_ns)),
-                ms(t.map(|t| t.max_ns)),
-                if i == self.chosen { "  ← chosen" } else { "" }
-            );
+            r.table_row(&mut s, i, i == self.chosen);
         }
         let c = &self.costs;
         let _ = writeln!(
@@ -286,6 +261,50 @@ impl Calibration {
     }
 }
 
+impl RungResult {
+    /// Rung `i`'s line of [`Calibration::table`].
+    fn table_row(&self, s: &mut String, i: usize, chosen: bool) {
+        let ms = |v: Option<u64>| v.map_or("–".to_string(), |ns| format!("{:.3}", ns as f64 * 1e-6));
+        let t = self.verify.or(self.probe);
+        let verified = self.verify.is_some();
+        let verdict = match self.verdict {
+            Verdict::Fits => "fits",
+            Verdict::Probed => "probed",
+            Verdict::TooSlow => "too slow",
+            Verdict::NotTimed => "not timed",
+        };
+        let _ = writeln!(
+            s,
+            "{:>4} {:>2} {:>4} {:>3} {:>6} {:>12} {:>6} {:>8} {:>8} {:>8} {:>8} {:>8}  {verdict}{}",
+            i,
+            self.budget.iterations,
+            self.budget.samples,
+            self.budget.policy_samples,
+            self.budget.elites,
+            self.sample_steps,
+            t.map_or(0, |t| t.plans),
+            ms(t.map(|t| t.p50_ns)),
+            ms(t.map(|t| t.p90_ns)),
+            ms(t.filter(|_| verified).map(|t| t.p99_ns)),
+            ms(t.filter(|_| verified).map(|t| t.p999_ns)),
+            ms(t.map(|t| t.max_ns)),
+            if chosen { "  ← chosen" } else { "" }
+        );
+    }
+
+    fn untimed(m: &Model) -> RungResult {
+        RungResult {
+            budget: m.config().budget(),
+            sample_steps: m.config().sample_steps(),
+            probe: None,
+            verify: None,
+            over_limit: 0,
+            verdict: Verdict::NotTimed,
+            costs: Costs::default(),
+        }
+    }
+}
+
 /// How a batch of plans is paced and when it stops.
 struct Run {
     n: usize,
@@ -298,7 +317,7 @@ struct Run {
 }
 
 /// The clock and the absolute sleep of a calibration: the daemon passes CLOCK_MONOTONIC
-/// (`gaitd_ipc::monotonic_ns`, `gaitd_ipc::sleep_until`), tests simulated ones.
+/// (`gaitd_rt::monotonic_ns`, `gaitd_rt::sleep_until`), tests simulated ones.
 #[derive(Clone, Copy)]
 pub struct Pacing {
     pub now: fn() -> u64,
@@ -315,9 +334,47 @@ struct Lane<'a> {
     planned: usize,
 }
 
-impl Lane<'_> {
+impl<'a> Lane<'a> {
+    fn new(model: &'a Model, run: &Run, pace: Pacing) -> Lane<'a> {
+        let mut ws = model.workspace();
+        ws.set_clock(pace.now);
+        Lane {
+            model,
+            ws,
+            times: Vec::with_capacity(run.n),
+            over: 0,
+            gait: [0.5, 0.0, 0.0],
+            planned: 0,
+        }
+    }
+
     fn done(&self, run: &Run) -> bool {
         self.times.len() >= run.n || self.over > run.max_over
+    }
+
+    /// One tick's compute, timed: the estimator and the history, then the plan.
+    fn tick(&mut self, obs: &[f32; OBS_DIM], run: &Run, pace: Pacing) {
+        let mut frame = *obs;
+        let t0 = (pace.now)();
+        self.model.push_observation(&mut self.ws, &mut frame);
+        let out = self.model.plan(
+            &mut self.ws,
+            &PlanInput {
+                obs: &frame,
+                clock_phase: (self.planned as f32 * 0.013).fract(),
+                gait_prev: self.gait,
+                deadline_ns: 0,
+            },
+        );
+        let took = (pace.now)().saturating_sub(t0);
+        self.gait = out.gait;
+        self.planned += 1;
+        if self.planned > run.warm {
+            self.times.push(took);
+            if took > run.limit_ns {
+                self.over += 1;
+            }
+        }
     }
 }
 
@@ -328,21 +385,7 @@ type LaneResult = (Option<Timing>, usize, Costs);
 /// period grid (so rungs timed together see the same machine), until each has its plans or
 /// more than `run.max_over` over the limit, or `run.end_ns` passes.
 fn time_plans(models: &[&Model], obs: &[f32; OBS_DIM], run: &Run, pace: Pacing) -> Vec<LaneResult> {
-    let mut lanes: Vec<Lane> = models
-        .iter()
-        .map(|m| {
-            let mut ws = m.workspace();
-            ws.set_clock(pace.now);
-            Lane {
-                model: m,
-                ws,
-                times: Vec::with_capacity(run.n),
-                over: 0,
-                gait: [0.5, 0.0, 0.0],
-                planned: 0,
-            }
-        })
-        .collect();
+    let mut lanes: Vec<Lane> = models.iter().map(|m| Lane::new(m, run, pace)).collect();
     let mut next = (pace.now)();
     let mut turn = 0;
     while let Some(i) = (0..lanes.len())
@@ -362,29 +405,7 @@ fn time_plans(models: &[&Model], obs: &[f32; OBS_DIM], run: &Run, pace: Pacing) 
         if (pace.now)() >= run.end_ns {
             break;
         }
-        let l = &mut lanes[i];
-        let mut frame = *obs;
-        // A tick's compute is the estimator and the history, then the plan: time them together.
-        let t0 = (pace.now)();
-        l.model.push_observation(&mut l.ws, &mut frame);
-        let out = l.model.plan(
-            &mut l.ws,
-            &PlanInput {
-                obs: &frame,
-                clock_phase: (l.planned as f32 * 0.013).fract(),
-                gait_prev: l.gait,
-                deadline_ns: 0,
-            },
-        );
-        let took = (pace.now)().saturating_sub(t0);
-        l.gait = out.gait;
-        l.planned += 1;
-        if l.planned > run.warm {
-            l.times.push(took);
-            if took > run.limit_ns {
-                l.over += 1;
-            }
-        }
+        lanes[i].tick(obs, run, pace);
     }
     lanes
         .into_iter()
@@ -402,114 +423,20 @@ pub fn calibrate(
     pace: Pacing,
 ) -> Result<Calibration, ConfigError> {
     let start = (pace.now)();
-    let end = start + spec.max_ns;
-    let probe_end = start + spec.max_ns * 3 / 10;
     let models = LADDER
         .iter()
         .map(|b| model.with_budget(*b))
         .collect::<Result<Vec<_>, _>>()?;
-    let mut rungs: Vec<RungResult> = models
-        .iter()
-        .map(|m| RungResult {
-            budget: m.config().budget(),
-            sample_steps: m.config().sample_steps(),
-            probe: None,
-            verify: None,
-            over_limit: 0,
-            verdict: Verdict::NotTimed,
-            costs: Costs::default(),
-        })
-        .collect();
-
-    // 1. Probe upwards.
-    for (r, m) in rungs.iter_mut().zip(&models) {
-        let run = Run {
-            n: spec.probe_plans,
-            warm: 2,
-            max_over: usize::MAX,
-            limit_ns: spec.limit_ns,
-            end_ns: probe_end,
-            period_ns: spec.period_ns,
-        };
-        let (t, _, costs) = time_plans(&[m], obs, &run, pace)[0];
-        let Some(t) = t else { break };
-        (r.probe, r.costs) = (Some(t), costs);
-        if t.p50_ns > spec.limit_ns {
-            r.verdict = Verdict::TooSlow;
-            break;
-        }
-        r.verdict = Verdict::Probed;
-    }
-
-    // 2. Verify downwards from the largest promising rung, together with the rung below it
-    // (they take turns), so that when the larger one fails late the smaller one is judged
-    // already and on the same stretch of the machine.
-    let promising = |r: &RungResult| {
-        r.probe
-            .is_some_and(|p| p.p90_ns as f64 <= 0.8 * spec.limit_ns as f64)
+    let mut ladder = Ladder {
+        rungs: models.iter().map(RungResult::untimed).collect(),
+        models,
+        obs,
+        spec,
+        pace,
     };
-    let mut i = rungs.iter().rposition(promising).unwrap_or(0);
-    let mut verified = false;
-    let chosen = 'search: loop {
-        let left = end.saturating_sub((pace.now)());
-        let slot = spec.period_ns.max(rungs[i].probe.map_or(0, |p| p.p50_ns)).max(1);
-        let plans = |lanes: usize| {
-            spec.verify_plans
-                .min(((left / slot) as usize / lanes).saturating_sub(2))
-        };
-        // The pair when both can get enough plans, else this rung alone.
-        let (pair, n): (&[usize], usize) = if i > 0 && plans(2) >= spec.min_verify_plans {
-            (&[i, i - 1], plans(2))
-        } else {
-            (&[i], plans(1))
-        };
-        if n < spec.min_verify_plans {
-            // Out of time: this rung (promising on its probe, below any that failed),
-            // unverified.
-            break i;
-        }
-        // Two plans over the limit put the p99.9 of at most 1000 plans over it.
-        let run = Run {
-            n,
-            warm: 2,
-            max_over: 1.max(n / 1000),
-            limit_ns: spec.limit_ns,
-            end_ns: end,
-            period_ns: spec.period_ns,
-        };
-        let lanes: Vec<&Model> = pair.iter().map(|&k| &models[k]).collect();
-        let results = time_plans(&lanes, obs, &run, pace);
-        for (&k, &(t, over, costs)) in pair.iter().zip(&results) {
-            let r = &mut rungs[k];
-            (r.verify, r.over_limit, r.costs) = (t, over, costs);
-            let within = over <= run.max_over && t.is_some_and(|t| t.p999_ns <= spec.limit_ns);
-            r.verdict = match (within, t.is_some_and(|t| t.plans >= spec.min_verify_plans)) {
-                (true, true) => Verdict::Fits,
-                // Stopped by the time limit before enough plans: not judged.
-                (true, false) => Verdict::Probed,
-                (false, _) => Verdict::TooSlow,
-            };
-        }
-        // The larger of the pair comes first: the first that fits is the choice.
-        if let Some(&k) = pair.iter().find(|&&k| rungs[k].verdict == Verdict::Fits) {
-            verified = true;
-            break 'search k;
-        }
-        let lowest = *pair.last().unwrap_or(&0);
-        if pair.iter().any(|&k| rungs[k].verdict == Verdict::Probed) {
-            // Time ran out: the largest rung of the pair not found too slow, unverified.
-            break pair
-                .iter()
-                .copied()
-                .find(|&k| rungs[k].verdict != Verdict::TooSlow)
-                .unwrap_or(lowest);
-        }
-        if lowest == 0 {
-            // Nothing fits: the smallest rung, with the verdict saying so.
-            break 0;
-        }
-        i = lowest - 1;
-    };
+    ladder.probe(start + spec.max_ns * 3 / 10);
+    let (chosen, verified) = ladder.verify(start + spec.max_ns);
+    let rungs = ladder.rungs;
     Ok(Calibration {
         limit_ns: spec.limit_ns,
         horizon: model.config().horizon,
@@ -523,6 +450,123 @@ pub fn calibrate(
     })
 }
 
+/// A calibration under way: the ladder's models and what has been measured of them.
+struct Ladder<'a> {
+    models: Vec<Model>,
+    rungs: Vec<RungResult>,
+    obs: &'a [f32; OBS_DIM],
+    spec: &'a CalibrationSpec,
+    pace: Pacing,
+}
+
+impl Ladder<'_> {
+    /// Step 1, probe upwards: until the first rung whose median is over the limit, or
+    /// `end_ns`.
+    fn probe(&mut self, end_ns: u64) {
+        let spec = self.spec;
+        for (r, m) in self.rungs.iter_mut().zip(&self.models) {
+            let run = Run {
+                n: spec.probe_plans,
+                warm: 2,
+                max_over: usize::MAX,
+                limit_ns: spec.limit_ns,
+                end_ns,
+                period_ns: spec.period_ns,
+            };
+            let (t, _, costs) = time_plans(&[m], self.obs, &run, self.pace)[0];
+            let Some(t) = t else { break };
+            (r.probe, r.costs) = (Some(t), costs);
+            if t.p50_ns > spec.limit_ns {
+                r.verdict = Verdict::TooSlow;
+                break;
+            }
+            r.verdict = Verdict::Probed;
+        }
+    }
+
+    /// Step 2, verify downwards: from the largest promising rung, together with the rung
+    /// below it (they take turns), so that when the larger one fails late the smaller one is
+    /// judged already and on the same stretch of the machine. The chosen rung and whether it
+    /// was verified.
+    fn verify(&mut self, end_ns: u64) -> (usize, bool) {
+        let spec = self.spec;
+        let promising = |r: &RungResult| {
+            r.probe
+                .is_some_and(|p| p.p90_ns as f64 <= 0.8 * spec.limit_ns as f64)
+        };
+        let mut i = self.rungs.iter().rposition(promising).unwrap_or(0);
+        loop {
+            let left = end_ns.saturating_sub((self.pace.now)());
+            let slot = spec
+                .period_ns
+                .max(self.rungs[i].probe.map_or(0, |p| p.p50_ns))
+                .max(1);
+            let plans = |lanes: usize| {
+                spec.verify_plans
+                    .min(((left / slot) as usize / lanes).saturating_sub(2))
+            };
+            // The pair when both can get enough plans, else this rung alone.
+            let (pair, n): (&[usize], usize) = if i > 0 && plans(2) >= spec.min_verify_plans {
+                (&[i, i - 1], plans(2))
+            } else {
+                (&[i], plans(1))
+            };
+            if n < spec.min_verify_plans {
+                // Out of time: this rung (promising on its probe, below any that failed),
+                // unverified.
+                return (i, false);
+            }
+            self.verify_pair(pair, n, end_ns);
+            let rungs = &self.rungs;
+            // The larger of the pair comes first: the first that fits is the choice.
+            if let Some(&k) = pair.iter().find(|&&k| rungs[k].verdict == Verdict::Fits) {
+                return (k, true);
+            }
+            let lowest = *pair.last().unwrap_or(&0);
+            if pair.iter().any(|&k| rungs[k].verdict == Verdict::Probed) {
+                // Time ran out: the largest rung of the pair not found too slow, unverified.
+                let k = pair
+                    .iter()
+                    .copied()
+                    .find(|&k| rungs[k].verdict != Verdict::TooSlow);
+                return (k.unwrap_or(lowest), false);
+            }
+            if lowest == 0 {
+                // Nothing fits: the smallest rung, with the verdict saying so.
+                return (0, false);
+            }
+            i = lowest - 1;
+        }
+    }
+
+    /// Times the rungs `pair` together, `n` plans each, and gives each its verdict.
+    fn verify_pair(&mut self, pair: &[usize], n: usize, end_ns: u64) {
+        let spec = self.spec;
+        // Two plans over the limit put the p99.9 of at most 1000 plans over it.
+        let run = Run {
+            n,
+            warm: 2,
+            max_over: 1.max(n / 1000),
+            limit_ns: spec.limit_ns,
+            end_ns,
+            period_ns: spec.period_ns,
+        };
+        let lanes: Vec<&Model> = pair.iter().map(|&k| &self.models[k]).collect();
+        let results = time_plans(&lanes, self.obs, &run, self.pace);
+        for (&k, &(t, over, costs)) in pair.iter().zip(&results) {
+            let r = &mut self.rungs[k];
+            (r.verify, r.over_limit, r.costs) = (t, over, costs);
+            let within = over <= run.max_over && t.is_some_and(|t| t.p999_ns <= spec.limit_ns);
+            r.verdict = match (within, t.is_some_and(|t| t.plans >= spec.min_verify_plans)) {
+                (true, true) => Verdict::Fits,
+                // Stopped by the time limit before enough plans: not judged.
+                (true, false) => Verdict::Probed,
+                (false, _) => Verdict::TooSlow,
+            };
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use std::cell::Cell;
@@ -531,22 +575,10 @@ mod tests {
 
     use super::*;
     use crate::config::PlannerConfig;
-
-    thread_local! {
-        static NOW: Cell<u64> = const { Cell::new(0) };
-    }
-
-    /// Time that advances 1 µs per read: a plan's time is then its number of deadline checks
-    /// and measurements, which grows with its work.
-    fn fake_clock() -> u64 {
-        NOW.with(|n| {
-            n.set(n.get() + 1000);
-            n.get()
-        })
-    }
+    use crate::test_clock::fake_clock;
 
     fn fake_sleep(until: u64) {
-        NOW.with(|n| n.set(n.get().max(until)));
+        crate::test_clock::sleep_to(until);
     }
 
     const FAKE: Pacing = Pacing {
@@ -728,10 +760,7 @@ mod tests {
         } else {
             1000
         };
-        NOW.with(|n| {
-            n.set(n.get() + step);
-            n.get()
-        })
+        crate::test_clock::advance(step)
     }
 
     fn counted_sleep(until: u64) {
@@ -786,7 +815,7 @@ mod tests {
         };
         // Back to back (period 0): nothing sleeps.
         let real = Pacing {
-            now: crate::monotonic_ns,
+            now: gaitd_rt::monotonic_ns,
             sleep_until: |_| {},
         };
         let c = calibrate(&m, &observation(), &s, real).unwrap();

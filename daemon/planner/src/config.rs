@@ -60,88 +60,98 @@ pub enum InitMean {
     Policy,
 }
 
-/// Every planner parameter. Profiles give complete values; a config file may override any.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PlannerConfig {
-    pub profile: String,
-    pub horizon: usize,
-    pub iterations: usize,
-    pub samples: usize,
-    pub policy_samples: usize,
-    pub elites: usize,
-    pub gamma: f32,
+/// Most planner threads a config may ask for.
+pub const MAX_THREADS: usize = 64;
+
+/// Declares every planner parameter once, with its doc and its value in the paper profile:
+/// the config ([`PlannerConfig`]), the `[planner]` table of overrides ([`PlannerSection`],
+/// the same fields, each optional) and the overriding ([`PlannerConfig::from_section`]) are
+/// generated from the one list.
+macro_rules! planner_parameters {
+    ($($(#[$doc:meta])* $field:ident: $ty:ty = $paper:expr,)*) => {
+        /// Every planner parameter. Profiles give complete values; a config file may override
+        /// any.
+        #[derive(Debug, Clone, PartialEq)]
+        pub struct PlannerConfig {
+            pub profile: String,
+            $($(#[$doc])* pub $field: $ty,)*
+        }
+
+        /// The `[planner]` table: a profile name plus optional overrides.
+        #[derive(Debug, Clone, Default, Deserialize)]
+        #[serde(deny_unknown_fields)]
+        pub struct PlannerSection {
+            pub profile: Option<String>,
+            $($(#[$doc])* pub $field: Option<$ty>,)*
+            /// Size the budget (samples, iterations, policy copies) by timing plans at start-up.
+            /// Unset: yes for the realtime profile under the real-time clock when no budget field
+            /// is given.
+            pub calibrate: Option<bool>,
+            /// The share of the control period a calibrated plan's p99.9 may take.
+            pub calibration_share: Option<f32>,
+        }
+
+        impl PlannerConfig {
+            /// The paper's Table II: H 6, N 6, M 500, Mπ 30, 60 elites, γ 0.99, β 0.95, T 0.5.
+            pub fn paper() -> PlannerConfig {
+                PlannerConfig {
+                    profile: "paper".into(),
+                    $($field: $paper,)*
+                }
+            }
+
+            /// Every field `s` sets, over this config's.
+            fn override_with(&mut self, s: &PlannerSection) {
+                $(if let Some(v) = &s.$field {
+                    self.$field = v.clone();
+                })*
+            }
+        }
+    };
+}
+
+planner_parameters! {
+    horizon: usize = 6,
+    iterations: usize = 6,
+    samples: usize = 500,
+    policy_samples: usize = 30,
+    elites: usize = 60,
+    gamma: f32 = 0.99,
     /// β of the momentum update, under `momentum`'s convention.
-    pub momentum_beta: f32,
-    pub momentum: Momentum,
+    momentum_beta: f32 = 0.95,
+    momentum: Momentum = Momentum::NewFit,
     /// T in w = exp(T·(R − R_max)).
-    pub temperature: f32,
-    pub sigma_init_action: f32,
-    pub sigma_init_gait: f32,
-    pub sigma_min: f32,
-    pub sigma_max: f32,
+    temperature: f32 = 0.5,
+    sigma_init_action: f32 = 0.5,
+    sigma_init_gait: f32 = 0.1,
+    sigma_min: f32 = 0.05,
+    sigma_max: f32 = 2.0,
     /// Noise on the policy copies after their first step.
-    pub sigma_policy: f32,
+    sigma_policy: f32 = 0.1,
     /// α1..α4 weight the reward net's terms, α5 the actor divergence, α6 the gait continuity.
-    pub alphas: [f32; 6],
-    pub output: OutputMode,
-    pub init_mean: InitMean,
-    pub seed: u64,
+    alphas: [f32; 6] = [1.0, 1.0, 1.0, 1.0, 0.1, 1.0],
+    output: OutputMode = OutputMode::Sample,
+    init_mean: InitMean = InitMean::Shifted,
+    seed: u64 = 1,
     /// "auto" or a kernel name (scalar, glam, avx2, avx512).
-    pub kernel: String,
+    kernel: String = "auto".into(),
     /// Rows of a rollout step run between two deadline checks; 0 picks a multiple of the
     /// kernel's row tile near 48. A value ≥ `samples` checks once per step.
-    pub chunk_rows: usize,
+    chunk_rows: usize = 0,
     /// A piece of a plan starts only if this many times its cost estimate still fits before
     /// the deadline: it may run that much slower than usual (a busy host, cold caches) and
     /// still end in time. The pieces are small, so the reserve is a few tenths of a ms.
-    pub deadline_safety: f32,
+    /// (`make bench`, "deadline overrun": with [D]'s 1.5 a slowed core made 3 % of the plans
+    /// cut by their deadline end more than 0.3 ms late; with 4, none of 600.)
+    deadline_safety: f32 = 4.0,
     /// Planner threads: the calling (control) thread plus `threads − 1` workers, created and
     /// pinned with the workspace, taking blocks of the samples to roll out as they come free.
     /// The plan is the same for every value. 1 (default) on a 2-core machine, where the
     /// simulator or the bridge owns the other core.
-    pub threads: usize,
+    threads: usize = 1,
     /// The CPU of each worker (`threads − 1` entries); empty: the online CPUs other than the
     /// control thread's, in turn.
-    pub worker_cpus: Vec<usize>,
-}
-
-/// Most planner threads a config may ask for.
-pub const MAX_THREADS: usize = 64;
-
-/// The `[planner]` table: a profile name plus optional overrides.
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PlannerSection {
-    pub profile: Option<String>,
-    pub horizon: Option<usize>,
-    pub iterations: Option<usize>,
-    pub samples: Option<usize>,
-    pub policy_samples: Option<usize>,
-    pub elites: Option<usize>,
-    pub gamma: Option<f32>,
-    pub momentum_beta: Option<f32>,
-    pub momentum: Option<Momentum>,
-    pub temperature: Option<f32>,
-    pub sigma_init_action: Option<f32>,
-    pub sigma_init_gait: Option<f32>,
-    pub sigma_min: Option<f32>,
-    pub sigma_max: Option<f32>,
-    pub sigma_policy: Option<f32>,
-    pub alphas: Option<[f32; 6]>,
-    pub output: Option<OutputMode>,
-    pub init_mean: Option<InitMean>,
-    pub seed: Option<u64>,
-    pub kernel: Option<String>,
-    pub chunk_rows: Option<usize>,
-    pub deadline_safety: Option<f32>,
-    pub threads: Option<usize>,
-    pub worker_cpus: Option<Vec<usize>>,
-    /// Size the budget (samples, iterations, policy copies) by timing plans at start-up.
-    /// Unset: yes for the realtime profile under the real-time clock when no budget field
-    /// is given.
-    pub calibrate: Option<bool>,
-    /// The share of the control period a calibrated plan's p99.9 may take.
-    pub calibration_share: Option<f32>,
+    worker_cpus: Vec<usize> = Vec::new(),
 }
 
 impl PlannerSection {
@@ -187,38 +197,6 @@ pub enum ConfigError {
 }
 
 impl PlannerConfig {
-    /// The paper's Table II: H 6, N 6, M 500, Mπ 30, 60 elites, γ 0.99, β 0.95, T 0.5.
-    pub fn paper() -> PlannerConfig {
-        PlannerConfig {
-            profile: "paper".into(),
-            horizon: 6,
-            iterations: 6,
-            samples: 500,
-            policy_samples: 30,
-            elites: 60,
-            gamma: 0.99,
-            momentum_beta: 0.95,
-            momentum: Momentum::NewFit,
-            temperature: 0.5,
-            sigma_init_action: 0.5,
-            sigma_init_gait: 0.1,
-            sigma_min: 0.05,
-            sigma_max: 2.0,
-            sigma_policy: 0.1,
-            alphas: [1.0, 1.0, 1.0, 1.0, 0.1, 1.0],
-            output: OutputMode::Sample,
-            init_mean: InitMean::Shifted,
-            seed: 1,
-            kernel: "auto".into(),
-            chunk_rows: 0,
-            // `make bench`, "deadline overrun": with [D]'s 1.5 a slowed core made 3 % of the
-            // plans cut by their deadline end more than 0.3 ms late; with 4, none of 600.
-            deadline_safety: 4.0,
-            threads: 1,
-            worker_cpus: Vec::new(),
-        }
-    }
-
     /// The realtime profile: H 4, and a budget the daemon calibrates at start-up on the
     /// machine it runs on (see [`crate::calibrate`]). These fixed values are the budget of
     /// lockstep runs and of configs that disable calibration.
@@ -245,34 +223,7 @@ impl PlannerConfig {
     /// The profile named in `s` (default realtime) with its overrides applied, validated.
     pub fn from_section(s: &PlannerSection) -> Result<PlannerConfig, ConfigError> {
         let mut c = Self::profile(s.profile.as_deref().unwrap_or("realtime"))?;
-        macro_rules! set {
-            ($($f:ident),*) => {$( if let Some(v) = &s.$f { c.$f = v.clone(); } )*};
-        }
-        set!(
-            horizon,
-            iterations,
-            samples,
-            policy_samples,
-            elites,
-            gamma,
-            momentum_beta,
-            momentum,
-            temperature,
-            sigma_init_action,
-            sigma_init_gait,
-            sigma_min,
-            sigma_max,
-            sigma_policy,
-            alphas,
-            output,
-            init_mean,
-            seed,
-            kernel,
-            chunk_rows,
-            deadline_safety,
-            threads,
-            worker_cpus
-        );
+        c.override_with(s);
         c.validate()?;
         if let Some(share) = s.calibration_share {
             if !(share.is_finite() && share > 0.0 && share <= 1.0) {
@@ -327,14 +278,15 @@ impl PlannerConfig {
         (self.policy_samples + self.iterations * self.samples) * self.horizon
     }
 
+    /// Every value in its range, the first one that is not named in the error.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        fn bad(field: &'static str, value: impl std::fmt::Display, why: &str) -> ConfigError {
-            ConfigError::Invalid {
-                field,
-                value: value.to_string(),
-                why: why.into(),
-            }
-        }
+        self.validate_budget()?;
+        self.validate_distribution()?;
+        self.validate_execution()
+    }
+
+    /// The horizon and the sampling budget.
+    fn validate_budget(&self) -> Result<(), ConfigError> {
         let c = self;
         if !(1..=MAX_HORIZON).contains(&c.horizon) {
             return Err(bad(
@@ -359,6 +311,12 @@ impl PlannerConfig {
         if c.elites < 1 || c.elites > c.candidates() {
             return Err(bad("elites", c.elites, "must be in 1..=samples + policy_samples"));
         }
+        Ok(())
+    }
+
+    /// The return's and the refit's parameters.
+    fn validate_distribution(&self) -> Result<(), ConfigError> {
+        let c = self;
         let unit = |v: f32| v.is_finite() && (0.0..=1.0).contains(&v);
         if !unit(c.gamma) {
             return Err(bad("gamma", c.gamma, "must be in [0, 1]"));
@@ -390,6 +348,12 @@ impl PlannerConfig {
                 "each must be finite and ≥ 0",
             ));
         }
+        Ok(())
+    }
+
+    /// How a plan runs: its deadline checks, threads and kernel.
+    fn validate_execution(&self) -> Result<(), ConfigError> {
+        let c = self;
         if !(c.deadline_safety.is_finite() && (1.0..=100.0).contains(&c.deadline_safety)) {
             return Err(bad("deadline_safety", c.deadline_safety, "must be in 1..=100"));
         }
@@ -426,6 +390,14 @@ impl PlannerConfig {
             ));
         }
         Ok(())
+    }
+}
+
+fn bad(field: &'static str, value: impl std::fmt::Display, why: &str) -> ConfigError {
+    ConfigError::Invalid {
+        field,
+        value: value.to_string(),
+        why: why.into(),
     }
 }
 
@@ -492,6 +464,69 @@ mod tests {
         assert!(PlannerConfig::realtime()
             .with_budget(Budget { elites: 0, ..b })
             .is_err());
+    }
+
+    #[test]
+    fn every_field_overrides_its_profile_value() {
+        let c = PlannerConfig::from_section(&section(
+            r#"
+            profile = "paper"
+            horizon = 5
+            iterations = 3
+            samples = 100
+            policy_samples = 10
+            elites = 20
+            gamma = 0.9
+            momentum_beta = 0.5
+            momentum = "previous"
+            temperature = 2.0
+            sigma_init_action = 0.4
+            sigma_init_gait = 0.2
+            sigma_min = 0.1
+            sigma_max = 1.5
+            sigma_policy = 0.3
+            alphas = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+            output = "mean"
+            init_mean = "policy"
+            seed = 9
+            kernel = "scalar"
+            chunk_rows = 7
+            deadline_safety = 2.0
+            threads = 2
+            worker_cpus = [1]
+            calibrate = false
+            calibration_share = 0.5
+            "#,
+        ))
+        .unwrap();
+        // Every field by name: a new parameter must be added here too.
+        let want = PlannerConfig {
+            profile: "paper".into(),
+            horizon: 5,
+            iterations: 3,
+            samples: 100,
+            policy_samples: 10,
+            elites: 20,
+            gamma: 0.9,
+            momentum_beta: 0.5,
+            momentum: Momentum::Previous,
+            temperature: 2.0,
+            sigma_init_action: 0.4,
+            sigma_init_gait: 0.2,
+            sigma_min: 0.1,
+            sigma_max: 1.5,
+            sigma_policy: 0.3,
+            alphas: [1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+            output: OutputMode::Mean,
+            init_mean: InitMean::Policy,
+            seed: 9,
+            kernel: "scalar".into(),
+            chunk_rows: 7,
+            deadline_safety: 2.0,
+            threads: 2,
+            worker_cpus: vec![1],
+        };
+        assert_eq!(c, want);
     }
 
     #[test]

@@ -7,9 +7,13 @@ pub mod calibrate;
 pub mod config;
 pub mod estimator;
 mod factored;
+#[cfg(test)]
+mod fingerprint;
 mod model;
 mod normalise;
 mod pool;
+#[cfg(test)]
+mod test_clock;
 
 pub use calibrate::{Calibration, CalibrationSpec};
 pub use config::{
@@ -19,7 +23,6 @@ pub use config::{
 pub use estimator::{Estimator, EstimatorState, MAX_ESTIMATE};
 pub use factored::VARYING_LEN as STEP0_INPUTS;
 pub use model::{
-    monotonic_ns, Costs, Fallback, Model, PlanInput, PlanOutput, PlanTimings, PlannerError, Workspace, D,
-    GAMMA_TOLERANCE,
+    Costs, Fallback, Model, PlanInput, PlanOutput, PlanTimings, PlannerError, Workspace, D, GAMMA_TOLERANCE,
 };
 pub use pool::on_worker_start;

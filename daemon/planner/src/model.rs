@@ -3,6 +3,7 @@
 //! [`Model::workspace`] at start-up. [`Model::plan`] is Algorithm 1 (see the crate README)
 //! and allocates nothing.
 
+use std::ops::Range;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
@@ -310,18 +311,6 @@ fn would_miss(safety: f32, mean: &mut f64, units: usize, now_ns: u64, deadline_n
     miss
 }
 
-/// CLOCK_MONOTONIC in ns: the planner's clock unless a test installs another
-/// ([`Workspace::set_clock`]).
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes only into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
 impl Workspace {
     /// The current cost estimates.
     pub fn costs(&self) -> Costs {
@@ -352,7 +341,18 @@ impl Workspace {
     pub fn set_clock(&mut self, clock: fn() -> u64) {
         self.clock = clock;
     }
+
+    /// The distribution the last plan left (μ, σ, the next tick's warm start, whether it is
+    /// used), for the fingerprint.
+    #[cfg(test)]
+    pub(crate) fn distribution(&self) -> (&Steps, &Steps, &Steps, bool) {
+        (&self.mu, &self.sigma, &self.prev_mu, self.have_prev)
+    }
 }
+
+/// One value per step and sampled dimension.
+#[cfg(test)]
+type Steps = [[f32; D]; MAX_HORIZON];
 
 /// A step's action (as sampled) and its gait wrapped to [0, 1).
 fn split_step(x: &[f32; D]) -> ([f32; A], [f32; G]) {
@@ -382,6 +382,25 @@ fn slack(deadline_ns: u64, end_ns: u64) -> i64 {
 }
 
 impl PlanOutput {
+    /// `action` before any iteration: no returns yet, only the given timings.
+    fn before_iterations(
+        action: [f32; A],
+        gait: [f32; G],
+        fallback: Fallback,
+        timings: PlanTimings,
+    ) -> PlanOutput {
+        PlanOutput {
+            action,
+            gait,
+            iterations: 0,
+            fallback,
+            best_return: f32::NAN,
+            elite_return: f32::NAN,
+            timings,
+            slack_ns: 0,
+        }
+    }
+
     /// A tick that sends `action` without planning (see [`Fallback`]).
     fn unplanned(
         action: [f32; A],
@@ -391,18 +410,13 @@ impl PlanOutput {
         now: u64,
         deadline_ns: u64,
     ) -> PlanOutput {
+        let timings = PlanTimings {
+            total_ns: now.saturating_sub(t0),
+            ..PlanTimings::default()
+        };
         PlanOutput {
-            action,
-            gait,
-            iterations: 0,
-            fallback,
-            best_return: f32::NAN,
-            elite_return: f32::NAN,
-            timings: PlanTimings {
-                total_ns: now.saturating_sub(t0),
-                ..PlanTimings::default()
-            },
             slack_ns: slack(deadline_ns, now),
+            ..PlanOutput::before_iterations(action, gait, fallback, timings)
         }
     }
 }
@@ -500,6 +514,69 @@ fn linear(
     })
 }
 
+/// The weights' normaliser, after refusing weights the planner cannot use with `cfg`: a
+/// value trained with another γ, reward or value nets without one output per reward term,
+/// bad normalisation statistics, a policy that does not read the history.
+fn check_weights(dreamer: &Dreamer, cfg: &PlannerConfig) -> Result<Normaliser, PlannerError> {
+    let reward = &dreamer.manifest.reward;
+    // Written so that a NaN γ is refused too.
+    let same_gamma = (reward.gamma - cfg.gamma).abs() <= GAMMA_TOLERANCE;
+    if !same_gamma {
+        return Err(PlannerError::Gamma {
+            weights: reward.gamma,
+            config: cfg.gamma,
+        });
+    }
+    if dreamer.reward.outputs() != R || dreamer.value.outputs() != R {
+        return Err(PlannerError::Weights(format!(
+            "the reward and value nets need one output per reward term ({R}), they have {} and {}",
+            dreamer.reward.outputs(),
+            dreamer.value.outputs()
+        )));
+    }
+    let norm = Normaliser::new(&dreamer.manifest.normalisation)?;
+    let first = &dreamer.policy.layers[0];
+    if first.inputs != L * O || dreamer.policy.layers.len() < 2 {
+        return Err(PlannerError::Weights(format!(
+            "the policy's first layer takes {} inputs (expected {}) and it has {} layers (at least 2)",
+            first.inputs,
+            L * O,
+            dreamer.policy.layers.len()
+        )));
+    }
+    Ok(norm)
+}
+
+/// The policy's first layer factored by frame ([`Networks::policy_frames`] and
+/// [`Networks::policy_tails`] for a horizon of `horizon` steps).
+fn factor_policy(
+    first: &gaitd_weights::Layer,
+    horizon: usize,
+    kernel: Kernel,
+) -> Result<(Mlp, Vec<Mlp>), PlannerError> {
+    let hid = first.outputs;
+    // Row (t, o) of the per-frame matrix is W₁[o][Ot .. Ot + O].
+    let mut by_frame = vec![0.0; L * hid * O];
+    for t in 0..L {
+        for o in 0..hid {
+            let src = &first.weight[o * L * O + t * O..o * L * O + (t + 1) * O];
+            by_frame[(t * hid + o) * O..(t * hid + o + 1) * O].copy_from_slice(src);
+        }
+    }
+    let policy_frames = linear("policy", O, L * hid, &by_frame, kernel)?;
+    let mut policy_tails = Vec::with_capacity(horizon);
+    for k in 1..horizon.max(1) {
+        // The last k frame blocks: columns O(L − k) .. L·O.
+        let mut tail = vec![0.0; hid * k * O];
+        for o in 0..hid {
+            let row = &first.weight[o * L * O..(o + 1) * L * O];
+            tail[o * k * O..(o + 1) * k * O].copy_from_slice(&row[(L - k) * O..]);
+        }
+        policy_tails.push(linear("policy", k * O, hid, &tail, kernel)?);
+    }
+    Ok((policy_frames, policy_tails))
+}
+
 impl Model {
     pub fn new(dreamer: &Dreamer, cfg: PlannerConfig) -> Result<Model, PlannerError> {
         let kernel = if cfg.kernel == "auto" {
@@ -509,54 +586,10 @@ impl Model {
                 .filter(|k| k.available())
                 .ok_or_else(|| PlannerError::KernelUnavailable(cfg.kernel.clone()))?
         };
+        let norm = check_weights(dreamer, &cfg)?;
         let m = &dreamer.manifest;
-        let reward = &m.reward;
-        // Written so that a NaN γ is refused too.
-        let same_gamma = (reward.gamma - cfg.gamma).abs() <= GAMMA_TOLERANCE;
-        if !same_gamma {
-            return Err(PlannerError::Gamma {
-                weights: reward.gamma,
-                config: cfg.gamma,
-            });
-        }
-        if dreamer.reward.outputs() != R || dreamer.value.outputs() != R {
-            return Err(PlannerError::Weights(format!(
-                "the reward and value nets need one output per reward term ({R}), they have {} and {}",
-                dreamer.reward.outputs(),
-                dreamer.value.outputs()
-            )));
-        }
-        let norm = Normaliser::new(&m.normalisation)?;
         let first = &dreamer.policy.layers[0];
-        let hid = first.outputs;
-        if first.inputs != L * O || dreamer.policy.layers.len() < 2 {
-            return Err(PlannerError::Weights(format!(
-                "the policy's first layer takes {} inputs (expected {}) and it has {} layers (at least 2)",
-                first.inputs,
-                L * O,
-                dreamer.policy.layers.len()
-            )));
-        }
-        // Row (t, o) of the per-frame matrix is W₁[o][Ot .. Ot + O].
-        let mut by_frame = vec![0.0; L * hid * O];
-        for t in 0..L {
-            for o in 0..hid {
-                let src = &first.weight[o * L * O + t * O..o * L * O + (t + 1) * O];
-                by_frame[(t * hid + o) * O..(t * hid + o + 1) * O].copy_from_slice(src);
-            }
-        }
-        let policy_frames = linear("policy", O, L * hid, &by_frame, kernel)?;
-        let mut policy_tails = Vec::with_capacity(cfg.horizon);
-        for k in 1..cfg.horizon.max(1) {
-            // The last k frame blocks: columns O(L − k) .. L·O.
-            let mut tail = vec![0.0; hid * k * O];
-            for o in 0..hid {
-                let row = &first.weight[o * L * O..(o + 1) * L * O];
-                tail[o * k * O..(o + 1) * k * O].copy_from_slice(&row[(L - k) * O..]);
-            }
-            policy_tails.push(linear("policy", k * O, hid, &tail, kernel)?);
-        }
-        let policy_head = pack_layers("policy", &dreamer.policy.layers[1..], kernel)?;
+        let (policy_frames, policy_tails) = factor_policy(first, cfg.horizon, kernel)?;
         let mut discount = heapless::Vec::new();
         for k in 0..=cfg.horizon {
             let _ = discount.push(cfg.gamma.powi(k as i32));
@@ -564,7 +597,7 @@ impl Model {
         let nets = Networks {
             policy_frames,
             policy_tails,
-            policy_head,
+            policy_head: pack_layers("policy", &dreamer.policy.layers[1..], kernel)?,
             dynamics: Factored::new("dynamics", &predicted_dynamics(&dreamer.dynamics)?, kernel)?,
             reward: Factored::new("reward", &dreamer.reward.layers, kernel)?,
             value: pack("value", &dreamer.value, kernel)?,
@@ -575,7 +608,7 @@ impl Model {
             nets: Arc::new(nets),
             policy_b1: first.bias.clone(),
             policy_act1: activation(first.activation),
-            hidden1: hid,
+            hidden1: first.outputs,
             dynamics_last_inputs: dreamer.dynamics.layers.last().map_or(0, |l| l.inputs),
             chunk_rows: chunk_rows(cfg.chunk_rows, kernel),
             norm,
@@ -675,7 +708,8 @@ impl Model {
             frame: [0.0; O],
             has_history: false,
             costs: Costs::default(),
-            clock: monotonic_ns,
+            // CLOCK_MONOTONIC unless a test installs another (`set_clock`).
+            clock: gaitd_rt::monotonic_ns,
         }
     }
 
@@ -784,105 +818,122 @@ impl Model {
         a
     }
 
-    /// Algorithm 1: one plan from the current observation. Never allocates, never panics on
-    /// bad values (non-finite returns fall back to the warm-start action).
+    /// Algorithm 1: one plan from the current observation (TD-MPC2's `_plan`: warm start,
+    /// initial distribution, then per iteration sample, roll out and score, select the elites
+    /// and refit; see the crate README). Never allocates, never panics on bad values
+    /// (non-finite returns fall back to the warm-start action).
     pub fn plan(&self, ws: &mut Workspace, input: &PlanInput) -> PlanOutput {
         let c = &self.cfg;
-        let (h, m, p) = (c.horizon, c.samples, c.policy_samples);
-        let clock = ws.clock;
-        let deadline = input.deadline_ns;
+        let (clock, deadline) = (ws.clock, input.deadline_ns);
         let t0 = clock();
         if !input.obs.iter().all(|v| v.is_finite()) {
             ws.have_prev = false;
             let action = self.policy_action(ws);
-            return PlanOutput::unplanned(
-                action,
-                input.gait_prev,
-                Fallback::InvalidInput,
-                t0,
-                clock(),
-                deadline,
-            );
+            let gait = input.gait_prev;
+            return PlanOutput::unplanned(action, gait, Fallback::InvalidInput, t0, clock(), deadline);
         }
-
-        // No time even for the warm start (the tick woke late): send the previous plan's
-        // shifted first action, which is this tick's warm-start mean, and do no work.
+        // No time even for the warm start (the tick woke late): the previous plan, shifted.
         let shifted = c.init_mean == InitMean::Shifted && ws.have_prev;
         if shifted && would_miss(c.deadline_safety, &mut ws.costs.warm_step_ns, 1, t0, deadline) {
-            let (action, gait) = split_step(&ws.prev_mu[0]);
-            let prev = ws.prev_mu;
-            shift(&prev, &mut ws.prev_mu, h);
-            return PlanOutput::unplanned(action, gait, Fallback::Deadline, t0, clock(), deadline);
+            return self.late(ws, t0, deadline);
         }
+        // 1. Warm start: the policy copies through the dynamics, scored like every candidate.
+        let fallback = self.warm_start(ws, input);
+        let warm_start_ns = clock() - t0;
+        // 2. The initial distribution. Its first step is the warm-start action a tick falls
+        // back to when the plan cannot finish in time.
+        self.initial_distribution(ws, input, shifted);
+        let (action, gait) = split_step(&ws.mu[0]);
+        let timings = PlanTimings {
+            warm_start_ns,
+            ..PlanTimings::default()
+        };
+        let mut out = PlanOutput::before_iterations(action, gait, fallback, timings);
+        // 3–5. Iterations: sample, roll out and score, select the elites and refit.
+        if fallback == Fallback::None {
+            self.iterate(ws, input, &mut out);
+        }
+        // 6. Output, and the shifted mean for the next tick.
+        self.output(ws, &mut out, t0, deadline);
+        out
+    }
 
-        // 1. Warm start: Mπ policy copies through the dynamics, on lane 0. First the part of
-        // step 0's first layers that every candidate shares.
+    /// A tick with no time even for the warm start (it woke late): it sends the previous
+    /// plan's shifted first step, which is this tick's warm-start mean, and does no work.
+    fn late(&self, ws: &mut Workspace, t0: u64, deadline: u64) -> PlanOutput {
+        let (action, gait) = split_step(&ws.prev_mu[0]);
+        let prev = ws.prev_mu;
+        shift(&prev, &mut ws.prev_mu, self.cfg.horizon);
+        PlanOutput::unplanned(action, gait, Fallback::Deadline, t0, (ws.clock)(), deadline)
+    }
+
+    /// Step 1: the `Mπ` policy copies through the dynamics for `H` steps and the terminal
+    /// value, on lane 0, after the part of step 0's first layers every candidate shares. Their
+    /// returns are candidates' like the samples'. Step 0 always runs (copy 0's action is the
+    /// fallback); a later step, or the value, that would miss the deadline stops it.
+    fn warm_start(&self, ws: &mut Workspace, input: &PlanInput) -> Fallback {
+        let c = &self.cfg;
+        let (m, p) = (c.samples, c.policy_samples);
+        let (clock, deadline) = (ws.clock, input.deadline_ns);
         self.shared_parts(ws, input);
         for b in 0..p {
             ws.lanes[0].obs[b * O..(b + 1) * O].copy_from_slice(input.obs);
         }
         ws.returns[m..m + p].fill(0.0);
-        let mut fallback = Fallback::None;
-        for k in 0..h {
+        for k in 0..c.horizon {
             let step_start = clock();
-            // Step 0 always runs: its copy-0 action is the fallback.
-            if k > 0
-                && would_miss(
-                    c.deadline_safety,
-                    &mut ws.costs.warm_step_ns,
-                    1,
-                    step_start,
-                    deadline,
-                )
-            {
-                fallback = Fallback::Deadline;
-                break;
+            let warm_step_ns = &mut ws.costs.warm_step_ns;
+            if k > 0 && would_miss(c.deadline_safety, warm_step_ns, 1, step_start, deadline) {
+                return Fallback::Deadline;
             }
-            self.policy_step(ws, input, m, k);
-            let Parts {
-                shared,
-                lanes,
-                xs,
-                returns,
-                frames,
-                ..
-            } = ws.parts(input, 0, deadline);
-            self.step(
-                &mut lanes[0],
-                &shared,
-                &xs[m * h * D..],
-                &mut returns[m..m + p],
-                0..p,
-                k,
-            );
-            for copy in 0..p {
-                let f = (copy * h + k) * O;
-                self.normalised(&lanes[0].obs[copy * O..(copy + 1) * O], &mut frames[f..f + O]);
-            }
+            self.warm_step(ws, input, k);
             record(&mut ws.costs.warm_step_ns, (clock() - step_start) as f64);
         }
-        if fallback == Fallback::None {
-            let Parts {
-                shared,
-                lanes,
-                returns,
-                ..
-            } = ws.parts(input, 0, deadline);
-            if !self.terminal(&mut lanes[0], &shared, &mut returns[m..m + p], p) {
-                fallback = Fallback::Deadline;
-            }
+        let Parts {
+            shared,
+            lanes,
+            returns,
+            ..
+        } = ws.parts(input, 0, deadline);
+        if self.terminal(&mut lanes[0], &shared, &mut returns[m..m + p], p) {
+            Fallback::None
+        } else {
+            Fallback::Deadline
         }
-        let t1 = clock();
+    }
 
-        // 2. The initial distribution. Its first action is the warm-start action a tick falls
-        // back to when the plan cannot finish in time.
-        let from_policy = !shifted;
-        for k in 0..h {
-            if from_policy {
+    /// Warm-start step `k`: the copies' actions from the policy, one dynamics and reward step,
+    /// and each copy's predicted frame, normalised, appended to its history.
+    fn warm_step(&self, ws: &mut Workspace, input: &PlanInput, k: usize) {
+        let c = &self.cfg;
+        let (h, m, p) = (c.horizon, c.samples, c.policy_samples);
+        self.policy_step(ws, input, m, k);
+        let Parts {
+            shared,
+            lanes,
+            xs,
+            returns,
+            frames,
+            ..
+        } = ws.parts(input, 0, input.deadline_ns);
+        let lane = &mut lanes[0];
+        self.step(lane, &shared, &xs[m * h * D..], &mut returns[m..m + p], 0..p, k);
+        for copy in 0..p {
+            let f = (copy * h + k) * O;
+            self.normalised(&lane.obs[copy * O..(copy + 1) * O], &mut frames[f..f + O]);
+        }
+    }
+
+    /// Step 2: μ⁰ is the previous plan's mean shifted one step (`shifted`) or copy 0's
+    /// trajectory with the last gait; σ⁰ the configured initial deviations.
+    fn initial_distribution(&self, ws: &mut Workspace, input: &PlanInput, shifted: bool) {
+        let c = &self.cfg;
+        for k in 0..c.horizon {
+            if shifted {
+                ws.mu[k] = ws.prev_mu[k];
+            } else {
                 ws.mu[k][..A].copy_from_slice(&ws.cloned[k]);
                 ws.mu[k][A..].copy_from_slice(&input.gait_prev);
-            } else {
-                ws.mu[k] = ws.prev_mu[k];
             }
             for d in 0..D {
                 ws.sigma[k][d] = if d < A {
@@ -892,66 +943,53 @@ impl Model {
                 };
             }
         }
+    }
 
-        let (warm_action, warm_gait) = split_step(&ws.mu[0]);
-
-        // 3–5. Iterations: sample, roll out, refit with momentum. The rollouts check the
-        // deadline before every chunk of rows, so a piece slowed while it runs (the machine
-        // busy elsewhere, a pre-emption) overruns by one chunk at most.
-        let mut timings = PlanTimings {
-            warm_start_ns: t1 - t0,
-            ..PlanTimings::default()
-        };
-        let mut iterations = 0;
-        let (mut best, mut elite_mean) = (f32::NAN, f32::NAN);
-        for _ in 0..c.iterations {
-            if fallback != Fallback::None {
-                break;
-            }
+    /// Steps 3–5, for up to `N` iterations: sample and roll out the `M` trajectories (scored
+    /// by their returns), select the elites and refit the distribution with momentum. The
+    /// rollouts check the deadline before every chunk of rows, so a piece slowed while it runs
+    /// (the machine busy elsewhere, a pre-emption) overruns by one chunk at most. Records the
+    /// iterations, their returns and timings, and why they stopped early, in `out`.
+    fn iterate(&self, ws: &mut Workspace, input: &PlanInput, out: &mut PlanOutput) {
+        let clock = ws.clock;
+        for _ in 0..self.cfg.iterations {
             let start = clock();
-            if !self.rollouts(ws, input, deadline) {
-                fallback = Fallback::Deadline;
-                break;
+            if !self.rollouts(ws, input, input.deadline_ns) {
+                out.fallback = Fallback::Deadline;
+                return;
             }
             let rolled = clock();
-            let Some((b, e)) = self.refit(ws) else {
-                fallback = Fallback::InvalidReturns;
-                break;
+            let Some((best, elite)) = self.refit(ws) else {
+                out.fallback = Fallback::InvalidReturns;
+                return;
             };
-            (best, elite_mean) = (b, e);
+            (out.best_return, out.elite_return) = (best, elite);
             let done = clock();
-            timings.rollout_ns += rolled - start;
-            timings.refit_ns += done - rolled;
-            iterations += 1;
+            out.timings.rollout_ns += rolled - start;
+            out.timings.refit_ns += done - rolled;
+            out.iterations += 1;
         }
+    }
 
-        // 6. Output, and the shifted mean for the next tick.
-        let (action, gait) = if fallback == Fallback::None {
+    /// Step 6: a plan that finished sends μ_N[0] (sampled with σ_N[0] in the `sample` mode,
+    /// clipped), one that did not keeps the warm-start action `out` holds. μ_N shifted one
+    /// step is the next tick's warm start when the plan finished.
+    fn output(&self, ws: &mut Workspace, out: &mut PlanOutput, t0: u64, deadline: u64) {
+        if out.fallback == Fallback::None {
             let (mut a, g) = split_step(&ws.mu[0]);
             for (j, v) in a.iter_mut().enumerate() {
-                if c.output == OutputMode::Sample {
+                if self.cfg.output == OutputMode::Sample {
                     *v += ws.sigma[0][j] * Distribution::<f32>::sample(&StandardNormal, &mut ws.rng);
                 }
                 *v = v.clamp(-self.action_clip, self.action_clip);
             }
-            (a, g)
-        } else {
-            (warm_action, warm_gait)
-        };
-        shift(&ws.mu, &mut ws.prev_mu, h);
-        ws.have_prev = fallback == Fallback::None;
-        let end = clock();
-        timings.total_ns = end - t0;
-        PlanOutput {
-            action,
-            gait,
-            iterations,
-            fallback,
-            best_return: best,
-            elite_return: elite_mean,
-            timings,
-            slack_ns: slack(deadline, end),
+            (out.action, out.gait) = (a, g);
         }
+        shift(&ws.mu, &mut ws.prev_mu, self.cfg.horizon);
+        ws.have_prev = out.fallback == Fallback::None;
+        let end = (ws.clock)();
+        out.timings.total_ns = end - t0;
+        out.slack_ns = slack(deadline, end);
     }
 
     /// The policy copies' actions at warm-start step `k`, written into their candidate rows;
@@ -1100,22 +1138,7 @@ impl Model {
                 return false;
             }
             for j in b..e {
-                // One stream per candidate (SplitMix64 seeding decorrelates neighbouring ids).
-                let id = (first + j) as u64;
-                let mut rng =
-                    Xoshiro256PlusPlus::seed_from_u64(sh.seed ^ id.wrapping_mul(0x9e37_79b9_7f4a_7c15));
-                for k in 0..h {
-                    let x = &mut xs[(j * h + k) * D..(j * h + k + 1) * D];
-                    for (d, xd) in x.iter_mut().enumerate() {
-                        let n: f32 = StandardNormal.sample(&mut rng);
-                        let v = sh.mu[k][d] + sh.sigma[k][d] * n;
-                        *xd = if d < A {
-                            v.clamp(-self.action_clip, self.action_clip)
-                        } else {
-                            obs::wrap01(v)
-                        };
-                    }
-                }
+                self.sample(sh, &mut xs[j * h * D..(j + 1) * h * D], first + j);
             }
             record(
                 &mut lane.sample_row_ns,
@@ -1146,49 +1169,46 @@ impl Model {
         self.terminal(lane, sh, returns, rows)
     }
 
+    /// Candidate `id`'s trajectory `x` (`[H][D]`) from N(μ, σ), actions clipped and gaits
+    /// wrapped, with the candidate's own noise stream (SplitMix64 seeding decorrelates
+    /// neighbouring ids).
+    #[inline]
+    fn sample(&self, sh: &Shared, x: &mut [f32], id: usize) {
+        let id = id as u64;
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(sh.seed ^ id.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        for (k, x) in x.chunks_exact_mut(D).enumerate() {
+            for (d, xd) in x.iter_mut().enumerate() {
+                let n: f32 = StandardNormal.sample(&mut rng);
+                let v = sh.mu[k][d] + sh.sigma[k][d] * n;
+                *xd = if d < A {
+                    v.clamp(-self.action_clip, self.action_clip)
+                } else {
+                    obs::wrap01(v)
+                };
+            }
+        }
+    }
+
     /// One step `k` for lane rows `rows`, whose trajectories and returns are `xs` and `returns`
     /// from row 0: ground the step's gait, run dynamics and reward, add the discounted
-    /// reward and the two deployment terms, advance the observations and ground the known
-    /// slots.
+    /// reward and the two deployment terms, advance the observations and ground the step's
+    /// actions.
     fn step(
         &self,
         lane: &mut Lane,
         sh: &Shared,
         xs: &[f32],
         returns: &mut [f32],
-        rows: std::ops::Range<usize>,
+        rows: Range<usize>,
         k: usize,
     ) {
-        let c = &self.cfg;
-        let h = c.horizon;
-        let (input, cloned) = (sh.input, sh.cloned);
-        let freq = input.obs[slot::GAIT_FREQ.start];
-        let phase = obs::wrap01(input.clock_phase + freq * self.dt * k as f32);
-        for b in rows.clone() {
-            let x = &xs[(b * h + k) * D..(b * h + k + 1) * D];
-            let o = &mut lane.obs[b * O..(b + 1) * O];
-            let g = [x[A], x[A + 1], x[A + 2]];
-            o[slot::GAIT].copy_from_slice(&g);
-            obs::set_clock(o, phase, g);
-            if k == 0 {
-                // Only the varying inputs: the rest is in the shared parts.
-                let v = &mut lane.var[b * VARYING_LEN..(b + 1) * VARYING_LEN];
-                for (vi, &i) in v.iter_mut().zip(&VARYING[..VARYING_LEN - A]) {
-                    *vi = self.norm.slot(i, o[i]);
-                }
-                v[VARYING_LEN - A..].copy_from_slice(&x[..A]);
-            } else {
-                let inp = &mut lane.inp[b * IN..(b + 1) * IN];
-                self.normalised(o, inp);
-                inp[O..].copy_from_slice(&x[..A]);
-            }
-        }
+        self.step_inputs(lane, sh, xs, rows.clone(), k);
         let Lane {
             inp,
             var,
             s_dynamics,
             s_reward,
-            obs,
+            obs: predicted,
             ..
         } = lane;
         let n = rows.len();
@@ -1210,44 +1230,74 @@ impl Model {
             returns[rows].fill(f32::NAN);
             return;
         };
-        let discount = self.discount[k];
-        let al = &c.alphas;
+        let h = self.cfg.horizon;
         for (r, b) in rows.enumerate() {
-            let cand = b;
-            let x = &xs[(cand * h + k) * D..(cand * h + k + 1) * D];
-            let rw = rew.row(r);
-            let learned = al[0] * rw[0] + al[1] * rw[1] + al[2] * rw[2] + al[3] * rw[3];
-            let mut divergence = 0.0;
-            for j in 0..A {
-                let d = x[j] - cloned[k][j];
-                divergence += d * d;
-            }
-            let mut gait_change = 0.0;
-            for i in 0..G {
-                let before = if k == 0 {
-                    input.gait_prev[i]
-                } else {
-                    xs[(cand * h + k - 1) * D + A + i]
-                };
-                let d = obs::wrap_half(x[A + i] - before);
-                gait_change += d * d;
-            }
-            returns[b] += discount * (learned - al[4] * divergence - al[5] * gait_change);
-
-            let o = &mut obs[b * O..(b + 1) * O];
+            returns[b] += self.discount[k] * self.step_reward(sh, xs, rew.row(r), b, k);
+            let o = &mut predicted[b * O..(b + 1) * O];
             // The command, frequency and duty stay as the rollout's start copied them.
-            let predicted = slot::PREDICTED.into_iter().flatten();
-            for (i, dv) in predicted.zip(delta.row(r)) {
+            for (i, dv) in slot::PREDICTED.into_iter().flatten().zip(delta.row(r)) {
                 o[i] += dv;
             }
-            if k == 0 {
-                o[slot::LAST_ACTION].copy_from_slice(&input.obs[slot::ACTION]);
+            let action = &xs[(b * h + k) * D..(b * h + k) * D + A];
+            let last = if k == 0 {
+                &sh.input.obs[slot::ACTION]
             } else {
-                let prev = &xs[(cand * h + k - 1) * D..(cand * h + k - 1) * D + A];
-                o[slot::LAST_ACTION].copy_from_slice(prev);
-            }
-            o[slot::ACTION].copy_from_slice(&x[..A]);
+                &xs[(b * h + k - 1) * D..(b * h + k - 1) * D + A]
+            };
+            obs::ground(o, None, Some((action, last)));
         }
+    }
+
+    /// Step `k`'s network inputs for lane rows `rows`: each row's observation grounded with
+    /// the step's gait and the clock advanced `k` steps, then at step 0 only its varying
+    /// inputs (the rest is in the shared parts), later the whole normalised observation and
+    /// the action.
+    #[inline]
+    fn step_inputs(&self, lane: &mut Lane, sh: &Shared, xs: &[f32], rows: Range<usize>, k: usize) {
+        let h = self.cfg.horizon;
+        let freq = sh.input.obs[slot::GAIT_FREQ.start];
+        let phase = obs::wrap01(sh.input.clock_phase + freq * self.dt * k as f32);
+        for b in rows {
+            let x = &xs[(b * h + k) * D..(b * h + k + 1) * D];
+            let o = &mut lane.obs[b * O..(b + 1) * O];
+            obs::ground(o, Some((phase, [x[A], x[A + 1], x[A + 2]])), None);
+            if k == 0 {
+                let v = &mut lane.var[b * VARYING_LEN..(b + 1) * VARYING_LEN];
+                for (vi, &i) in v.iter_mut().zip(&VARYING[..VARYING_LEN - A]) {
+                    *vi = self.norm.slot(i, o[i]);
+                }
+                v[VARYING_LEN - A..].copy_from_slice(&x[..A]);
+            } else {
+                let inp = &mut lane.inp[b * IN..(b + 1) * IN];
+                self.normalised(o, inp);
+                inp[O..].copy_from_slice(&x[..A]);
+            }
+        }
+    }
+
+    /// Candidate `b`'s reward at step `k`, before the discount: the reward net's terms `rw`
+    /// weighed with α1..α4, less α5 times the actor divergence and α6 times the gait change.
+    #[inline]
+    fn step_reward(&self, sh: &Shared, xs: &[f32], rw: &[f32], b: usize, k: usize) -> f32 {
+        let (h, al) = (self.cfg.horizon, &self.cfg.alphas);
+        let x = &xs[(b * h + k) * D..(b * h + k + 1) * D];
+        let learned = al[0] * rw[0] + al[1] * rw[1] + al[2] * rw[2] + al[3] * rw[3];
+        let mut divergence = 0.0;
+        for (a, cloned) in x[..A].iter().zip(&sh.cloned[k]) {
+            let d = a - cloned;
+            divergence += d * d;
+        }
+        let mut gait_change = 0.0;
+        for i in 0..G {
+            let before = if k == 0 {
+                sh.input.gait_prev[i]
+            } else {
+                xs[(b * h + k - 1) * D + A + i]
+            };
+            let d = obs::wrap_half(x[A + i] - before);
+            gait_change += d * d;
+        }
+        learned - al[4] * divergence - al[5] * gait_change
     }
 
     /// Adds γ^H·Σ_i α_i·V(n(ô_H))_i to the returns of the lane's first `rows` rows: the
@@ -1291,9 +1341,20 @@ impl Model {
     /// Top elites, softmax weights, weighted fit, clamp, momentum. Returns (best, elite mean)
     /// or None when no candidate has a finite return.
     fn refit(&self, ws: &mut Workspace) -> Option<(f32, f32)> {
+        let (elites, best, total, elite_mean) = self.select_elites(ws)?;
+        for k in 0..self.cfg.horizon {
+            for d in 0..D {
+                self.refit_value(ws, elites, total, k, d);
+            }
+        }
+        Some((best, elite_mean))
+    }
+
+    /// The top `elites` candidates by return, first in `ws.order`, and their weights
+    /// exp(T·(R − R_max)) in `ws.weights`: (elites, best return, total weight, the elites'
+    /// weighted mean return), or None when no return is finite.
+    fn select_elites(&self, ws: &mut Workspace) -> Option<(usize, f32, f32, f32)> {
         let c = &self.cfg;
-        let h = c.horizon;
-        let cands = c.candidates();
         for r in ws.returns.iter_mut() {
             if !r.is_finite() {
                 *r = f32::NEG_INFINITY;
@@ -1303,7 +1364,7 @@ impl Model {
             *o = i as u32;
         }
         let returns = &ws.returns;
-        let k_el = c.elites.min(cands);
+        let k_el = c.elites.min(c.candidates());
         ws.order.select_nth_unstable_by(k_el - 1, |a, b| {
             returns[*b as usize].total_cmp(&returns[*a as usize])
         });
@@ -1323,49 +1384,52 @@ impl Model {
             elite_mean += *w * returns[e as usize];
         }
         elite_mean /= total;
-        let weights = &ws.weights[..k_el];
+        Some((k_el, best, total, elite_mean))
+    }
+
+    /// μ[k][d] and σ[k][d] refit to the weighted elites (σ clamped), with momentum. Gait values
+    /// live on the circle: their deviations from the previous mean are fitted.
+    #[inline]
+    fn refit_value(&self, ws: &mut Workspace, elites: usize, total: f32, k: usize, d: usize) {
+        let c = &self.cfg;
+        let h = c.horizon;
+        let (elites, weights) = (&ws.order[..elites], &ws.weights[..elites]);
+        let at = |e: u32| ws.xs[(e as usize * h + k) * D + d];
+        let reference = ws.mu[k][d];
+        let dev = |e: u32| {
+            if d < A {
+                at(e) - reference
+            } else {
+                obs::wrap_half(at(e) - reference)
+            }
+        };
+        let mut mean_dev = 0.0;
+        for (&e, &w) in elites.iter().zip(weights) {
+            mean_dev += w * dev(e);
+        }
+        mean_dev /= total;
+        let mut var = 0.0;
+        for (&e, &w) in elites.iter().zip(weights) {
+            let q = dev(e) - mean_dev;
+            var += w * q * q;
+        }
+        let fit_mu = reference + mean_dev;
+        let fit_sigma = (var / total).sqrt().clamp(c.sigma_min, c.sigma_max);
         let beta = c.momentum_beta;
-        for k in 0..h {
-            for d in 0..D {
-                let at = |e: u32| ws.xs[(e as usize * h + k) * D + d];
-                let reference = ws.mu[k][d];
-                // Gait values live on the circle: fit deviations from the previous mean.
-                let dev = |e: u32| {
-                    if d < A {
-                        at(e) - reference
-                    } else {
-                        obs::wrap_half(at(e) - reference)
-                    }
-                };
-                let mut mean_dev = 0.0;
-                for (&e, &w) in elites.iter().zip(weights) {
-                    mean_dev += w * dev(e);
-                }
-                mean_dev /= total;
-                let mut var = 0.0;
-                for (&e, &w) in elites.iter().zip(weights) {
-                    let q = dev(e) - mean_dev;
-                    var += w * q * q;
-                }
-                let fit_mu = reference + mean_dev;
-                let fit_sigma = (var / total).sqrt().clamp(c.sigma_min, c.sigma_max);
-                let (mu, sigma) = (&mut ws.mu[k][d], &mut ws.sigma[k][d]);
-                match c.momentum {
-                    Momentum::NewFit => {
-                        *mu = beta * fit_mu + (1.0 - beta) * *mu;
-                        *sigma = beta * fit_sigma + (1.0 - beta) * *sigma;
-                    }
-                    Momentum::Previous => {
-                        *mu = beta * *mu + (1.0 - beta) * fit_mu;
-                        *sigma = beta * *sigma + (1.0 - beta) * fit_sigma;
-                    }
-                }
-                if d >= A {
-                    *mu = obs::wrap01(*mu);
-                }
+        let (mu, sigma) = (&mut ws.mu[k][d], &mut ws.sigma[k][d]);
+        match c.momentum {
+            Momentum::NewFit => {
+                *mu = beta * fit_mu + (1.0 - beta) * *mu;
+                *sigma = beta * fit_sigma + (1.0 - beta) * *sigma;
+            }
+            Momentum::Previous => {
+                *mu = beta * *mu + (1.0 - beta) * fit_mu;
+                *sigma = beta * *sigma + (1.0 - beta) * fit_sigma;
             }
         }
-        Some((best, elite_mean))
+        if d >= A {
+            *mu = obs::wrap01(*mu);
+        }
     }
 }
 

@@ -1,63 +1,22 @@
-//! Plans on two planner threads allocate nothing: a counting global allocator, armed on the
-//! calling thread and (through `on_worker_start`) on the worker, watches warmed-up plans,
-//! deadline-cut ones included. One test in its own binary, so nothing else runs meanwhile.
-
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
+//! Plans on two planner threads allocate nothing: the counting global allocator
+//! (`gaitd_rt::alloc`), armed on the calling thread and (through `on_worker_start`) on the
+//! worker, watches warmed-up plans, deadline-cut ones included. One test in its own binary, so nothing else runs meanwhile.
 
 use gaitd_planner::{Model, PlanInput, PlannerConfig};
+use gaitd_rt::alloc::{arm, counts, CountingAlloc};
 use gaitd_weights::obs::{slot, OBS_DIM};
 
-struct Counting;
-
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-static FREES: AtomicU64 = AtomicU64::new(0);
-
-thread_local! {
-    static ARMED: Cell<bool> = const { Cell::new(false) };
-}
-
-fn note(counter: &AtomicU64) {
-    if ARMED.try_with(Cell::get).unwrap_or(false) {
-        counter.fetch_add(1, Ordering::Relaxed);
-    }
-}
-
-// SAFETY: every call forwards to `System` unchanged; counting touches only atomics and a
-// const thread-local.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note(&ALLOCS);
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note(&ALLOCS);
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note(&ALLOCS);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        note(&FREES);
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static A: CountingAlloc = CountingAlloc;
 
-fn arm() {
-    ARMED.set(true);
+/// The worker's start hook: count its heap operations too.
+fn arm_worker() {
+    arm(true);
 }
 
 #[test]
 fn plans_on_two_threads_allocate_nothing() {
-    gaitd_planner::on_worker_start(arm);
+    gaitd_planner::on_worker_start(arm_worker);
     let d = gaitd_weights::random(5, &[256, 128]).unwrap();
     let cfg = PlannerConfig {
         threads: 2,
@@ -77,7 +36,7 @@ fn plans_on_two_threads_allocate_nothing() {
     let plan = |ws: &mut gaitd_planner::Workspace, o: &mut [f32; OBS_DIM], i: u64| {
         model.push_observation(ws, o);
         let deadline_ns = if i % 3 == 2 {
-            gaitd_planner::monotonic_ns() + 20_000
+            gaitd_rt::monotonic_ns() + 20_000
         } else {
             0
         };
@@ -94,8 +53,8 @@ fn plans_on_two_threads_allocate_nothing() {
     for i in 0..6 {
         plan(&mut ws, &mut o, i);
     }
-    arm();
-    let before = (ALLOCS.load(Ordering::Relaxed), FREES.load(Ordering::Relaxed));
+    arm(true);
+    let before = counts();
     let mut fallbacks = 0;
     let mut bad = 0;
     for i in 0..60 {
@@ -103,8 +62,8 @@ fn plans_on_two_threads_allocate_nothing() {
         fallbacks += (out.fallback != gaitd_planner::Fallback::None) as u32;
         bad += out.action.iter().any(|a| !a.is_finite()) as u32;
     }
-    let after = (ALLOCS.load(Ordering::Relaxed), FREES.load(Ordering::Relaxed));
-    ARMED.set(false);
+    let after = counts();
+    arm(false);
     assert_eq!(
         after, before,
         "(allocations, frees) during 60 plans on two threads"

@@ -275,7 +275,7 @@ fn an_inflated_cost_estimate_recovers_instead_of_falling_back_forever() {
         model.push_observation(&mut ws, &mut o);
         let mut inp = input(&o);
         // Ten times what the plan really needs.
-        inp.deadline_ns = gaitd_planner::monotonic_ns()
+        inp.deadline_ns = gaitd_rt::monotonic_ns()
             + 10 * (real.warm_step_ns * 4.0 + real.rollout_row_ns * 64.0 * 4.0 * 3.0) as u64;
         outcomes.push(model.plan(&mut ws, &inp).fallback);
     }

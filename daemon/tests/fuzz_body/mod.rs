@@ -231,7 +231,7 @@ pub fn check_entries(entries: &[Entry]) -> Option<Result<Config, ConfigError>> {
 pub fn value_from_bytes(kind: Kind, class: u8, b: [u8; 8]) -> toml::Value {
     use toml::Value;
     let u = u64::from_le_bytes(b);
-    let unit = (u >> 11) as f64 / (1u64 << 53) as f64;
+    let unit = gaitd_rt::sample::unit_f64(u);
     match class % 8 {
         0 => match kind {
             Kind::F32(lo, hi) => Value::Float((lo + unit as f32 * (hi - lo)).clamp(lo, hi) as f64),

@@ -11,11 +11,13 @@
 //! do not allocate once warm (the first few calls fill free lists; connecting a new peer may
 //! still allocate). With plain `ipc::Service` every publish allocated and freed one `Rc`
 //! (iceoryx2 wraps each loaned sample in one); the ports here use [`RtService`], the same
-//! service with a recycled handle, so publishing does not. The details, with the iceoryx2
-//! source locations, are in [`rt_service`]. The test `tests/no_alloc.rs` counts allocations.
+//! service with a recycled handle, so publishing does not. The details, naming the iceoryx2
+//! functions involved, are in [`rt_service`]. The test `tests/no_alloc.rs` counts allocations.
 
 use std::fmt;
 use std::time::Duration;
+
+use gaitd_rt::monotonic_ns;
 
 use gaitd_schema::{Message, MessageKind, SCHEMA_LAYOUT_HASH, SCHEMA_VERSION};
 use iceoryx2::prelude::*;
@@ -139,6 +141,25 @@ impl fmt::Display for IpcError {
 
 impl std::error::Error for IpcError {}
 
+/// The `map_err` adapter for an iceoryx2 failure that is not a schema mismatch: `what` on
+/// `service` failed, with iceoryx2's error as the detail. Building the closure costs nothing;
+/// only an error formats (allocates), so the per-tick calls stay allocation-free.
+fn iceoryx<'s, E: fmt::Debug>(what: &'static str, service: &'s str) -> impl FnOnce(E) -> IpcError + 's {
+    move |e| IpcError::Iceoryx {
+        what: what.into(),
+        service: service.into(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// The `map_err` adapter for a node or service name iceoryx2 refuses.
+fn bad_name<E: fmt::Debug>(name: &str) -> impl FnOnce(E) -> IpcError + '_ {
+    move |e| IpcError::BadName {
+        name: name.into(),
+        detail: format!("{e:?}"),
+    }
+}
+
 /// A process's connection: one iceoryx2 node and the service-name prefix.
 pub struct Ipc {
     node: Node<RtService>,
@@ -157,19 +178,12 @@ impl Ipc {
         // iceoryx2 warns on stdout that it runs without a config file; keep its errors only
         // (IOX2_LOG_LEVEL still overrides).
         set_log_level_from_env_or(LogLevel::Error);
-        let name = NodeName::new(node_name).map_err(|e| IpcError::BadName {
-            name: node_name.into(),
-            detail: format!("{e:?}"),
-        })?;
+        let name = NodeName::new(node_name).map_err(bad_name(node_name))?;
         let node = NodeBuilder::new()
             .name(&name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<RtService>()
-            .map_err(|e| IpcError::Iceoryx {
-                what: "creating node".into(),
-                service: node_name.into(),
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(iceoryx("creating node", node_name))?;
         // A crashed peer leaves its ports registered; without this a restarted process could
         // find the publisher slots full.
         node.try_cleanup_dead_nodes();
@@ -190,10 +204,7 @@ impl Ipc {
 
     fn service_name(&self, leaf: &str) -> Result<ServiceName, IpcError> {
         let full = format!("{}/{}", self.prefix, leaf);
-        ServiceName::new(&full).map_err(|e| IpcError::BadName {
-            name: full,
-            detail: format!("{e:?}"),
-        })
+        ServiceName::new(&full).map_err(bad_name(&full))
     }
 
     fn verifier() -> AttributeVerifier {
@@ -240,11 +251,7 @@ impl Ipc {
         let port = service
             .publisher_builder()
             .create()
-            .map_err(|e| IpcError::Iceoryx {
-                what: "creating a publisher on".into(),
-                service: topic.name().into(),
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(iceoryx("creating a publisher on", topic.name()))?;
         Ok(Publisher {
             port,
             session,
@@ -259,11 +266,7 @@ impl Ipc {
         let port = service
             .subscriber_builder()
             .create()
-            .map_err(|e| IpcError::Iceoryx {
-                what: "creating a subscriber on".into(),
-                service: topic.name().into(),
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(iceoryx("creating a subscriber on", topic.name()))?;
         Ok(Subscriber { port })
     }
 
@@ -287,11 +290,7 @@ impl Ipc {
             .open_event(wake)?
             .notifier_builder()
             .create()
-            .map_err(|e| IpcError::Iceoryx {
-                what: "creating a notifier on".into(),
-                service: wake.name().into(),
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(iceoryx("creating a notifier on", wake.name()))?;
         Ok(Notifier { port })
     }
 
@@ -300,11 +299,7 @@ impl Ipc {
             .open_event(wake)?
             .listener_builder()
             .create()
-            .map_err(|e| IpcError::Iceoryx {
-                what: "creating a listener on".into(),
-                service: wake.name().into(),
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(iceoryx("creating a listener on", wake.name()))?;
         Ok(Listener { port })
     }
 }
@@ -318,11 +313,7 @@ fn pubsub_error(name: &ServiceName, e: PublishSubscribeOpenOrCreateError) -> Ipc
             service: name.to_string(),
             detail: format!("{e:?}"),
         },
-        other => IpcError::Iceoryx {
-            what: "opening service".into(),
-            service: name.to_string(),
-            detail: format!("{other:?}"),
-        },
+        other => iceoryx("opening service", &name.to_string())(other),
     }
 }
 
@@ -334,49 +325,7 @@ fn event_error(name: &ServiceName, e: EventOpenOrCreateError) -> IpcError {
                 detail: format!("{e:?}"),
             }
         }
-        other => IpcError::Iceoryx {
-            what: "opening event service".into(),
-            service: name.to_string(),
-            detail: format!("{other:?}"),
-        },
-    }
-}
-
-/// Monotonic clock in nanoseconds (CLOCK_MONOTONIC), the time base of every header stamp.
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime only writes into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
-/// Asks the kernel to wake this thread within 1 µs of its timers instead of the default
-/// 50 µs slack: periodic loops call it once at start-up.
-pub fn tighten_timer_slack() {
-    // SAFETY: PR_SET_TIMERSLACK takes a plain integer and affects only the calling thread.
-    unsafe {
-        libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0);
-    }
-}
-
-/// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute, so late wake-ups do not drift);
-/// returns early only if a signal interrupts, so callers can check their shutdown flag.
-pub fn sleep_until(deadline_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
-    };
-    // SAFETY: plain syscall with a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
-    unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            std::ptr::null_mut(),
-        );
+        other => iceoryx("opening event service", &name.to_string())(other),
     }
 }
 
@@ -412,16 +361,14 @@ impl<M: Message + ZeroCopySend + fmt::Debug> Publisher<M> {
 
     /// Sends `msg` exactly as given (tests use it to inject malformed headers).
     pub fn send_raw(&self, msg: &M) -> Result<(), IpcError> {
-        let sample = self.port.loan_uninit().map_err(|e| IpcError::Iceoryx {
-            what: "loaning a sample from".into(),
-            service: "publisher".into(),
-            detail: format!("{e:?}"),
-        })?;
-        sample.write_payload(*msg).send().map_err(|e| IpcError::Iceoryx {
-            what: "sending on".into(),
-            service: "publisher".into(),
-            detail: format!("{e:?}"),
-        })?;
+        let sample = self
+            .port
+            .loan_uninit()
+            .map_err(iceoryx("loaning a sample from", "publisher"))?;
+        sample
+            .write_payload(*msg)
+            .send()
+            .map_err(iceoryx("sending on", "publisher"))?;
         Ok(())
     }
 
@@ -441,15 +388,11 @@ pub struct Subscriber<M: Message + ZeroCopySend + fmt::Debug> {
 impl<M: Message + ZeroCopySend + fmt::Debug> Subscriber<M> {
     /// The next queued message, copied out of shared memory, or None.
     pub fn try_recv(&self) -> Result<Option<M>, IpcError> {
-        match self.port.receive() {
-            Ok(Some(sample)) => Ok(Some(*sample)),
-            Ok(None) => Ok(None),
-            Err(e) => Err(IpcError::Iceoryx {
-                what: "receiving on".into(),
-                service: "subscriber".into(),
-                detail: format!("{e:?}"),
-            }),
-        }
+        let sample = self
+            .port
+            .receive()
+            .map_err(iceoryx("receiving on", "subscriber"))?;
+        Ok(sample.map(|s| *s))
     }
 }
 
@@ -459,11 +402,10 @@ pub struct Notifier {
 
 impl Notifier {
     pub fn notify(&self) -> Result<(), IpcError> {
-        self.port.notify().map(|_| ()).map_err(|e| IpcError::Iceoryx {
-            what: "notifying".into(),
-            service: "event".into(),
-            detail: format!("{e:?}"),
-        })
+        self.port
+            .notify()
+            .map(|_| ())
+            .map_err(iceoryx("notifying", "event"))
     }
 }
 
@@ -479,11 +421,7 @@ impl Listener {
             Ok(_) => Ok(got),
             // A signal woke us: the caller checks its shutdown flag.
             Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(got),
-            Err(e) => Err(IpcError::Iceoryx {
-                what: "waiting on".into(),
-                service: "event".into(),
-                detail: format!("{e:?}"),
-            }),
+            Err(e) => Err(iceoryx("waiting on", "event")(e)),
         }
     }
 
@@ -492,11 +430,7 @@ impl Listener {
         let mut got = false;
         self.port
             .try_wait(|_| got = true)
-            .map_err(|e| IpcError::Iceoryx {
-                what: "polling".into(),
-                service: "event".into(),
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(iceoryx("polling", "event"))?;
         Ok(got)
     }
 }
@@ -517,7 +451,7 @@ mod tests {
         let mut publ = ipc.publisher::<LowState>(42).unwrap();
         let mut m = LowState::empty(0);
         m.q = [0.0, 0.9, -1.8, 0.5, 0.9, -1.8, 0.0, 0.9, -1.8, 0.0, 0.9, -1.8];
-        m.temperature_c = [25.0; 12];
+        m.temperature_c = [25.0; gaitd_schema::NUM_JOINTS];
         let seq = publ.publish(&mut m).unwrap();
         let got = sub.try_recv().unwrap().expect("a sample");
         assert_eq!(got.q[3], 0.5);

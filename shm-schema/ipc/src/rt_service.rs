@@ -5,18 +5,18 @@
 //!
 //! Every `Publisher::loan_uninit()` (and `loan`, `loan_slice_uninit`, `loan_flatbuffer`,
 //! `send_copy`, which all go through it) takes a chunk from the shared-memory pool — no heap —
-//! and then wraps it in a `SampleMutUninit`, whose `SampleMutUninit::new`
-//! (`src/sample_mut_uninit.rs`, `new` at line 322) calls `ChunkMutSharedState::new`
-//! (`src/port/details/chunk_mut_shared_state.rs:102`). That calls
+//! and then wraps it in a `SampleMutUninit`, whose constructor `SampleMutUninit::new` calls
+//! `ChunkMutSharedState::new` (iceoryx2's `port::details::chunk_mut_shared_state`). That calls
 //! `Service::ArcThreadSafetyPolicy::new(ChunkMutInnerSharedState { .. })`, and for
-//! `ipc::Service` the policy is `SingleThreaded` (`src/service/ipc.rs:61`), which is
-//! `Rc::new(value)` (iceoryx2-cal `src/arc_sync_policy/single_threaded.rs`, `fn new`): one
-//! heap allocation per loan. `SampleMut::send(self)` (`src/sample_mut.rs:326`) consumes the
-//! sample, so the `Rc` is dropped after each send: one free per send. iceoryx2 has no hook to
-//! reuse that `Rc` (no allocator option on the publisher builder, no send that keeps the sample),
-//! so pre-loaning a pool of samples does not help either: sending frees each sample's `Rc`,
-//! and refilling the pool allocates again. `ipc_threadsafe::Service` has the same problem with
-//! an `Arc`. Receiving, `notify`, `try_wait` and `timed_wait` do not allocate.
+//! `ipc::Service` the policy is `SingleThreaded` (the `ArcThreadSafetyPolicy` associated type
+//! of `impl Service for ipc::Service`), whose `new` is `Rc::new(value)` (iceoryx2-cal
+//! `arc_sync_policy::single_threaded::SingleThreaded::new`): one heap allocation per loan.
+//! `SampleMut::send(self)` consumes the sample, so the `Rc` is dropped after each send: one
+//! free per send. iceoryx2 has no hook to reuse that `Rc` (no allocator option on the publisher
+//! builder, no send that keeps the sample), so pre-loaning a pool of samples does not help
+//! either: sending frees each sample's `Rc`, and refilling the pool allocates again.
+//! `ipc_threadsafe::Service` has the same problem with an `Arc`. Receiving, `notify`,
+//! `try_wait` and `timed_wait` do not allocate.
 //!
 //! # The fix
 //!
@@ -91,7 +91,10 @@ pub struct LocalArc<T: Send + fmt::Debug + Abandonable> {
 
 impl<T: Send + fmt::Debug + Abandonable> LocalArc<T> {
     fn inner(&self) -> &Inner<T> {
-        // SAFETY: `ptr` points to a live `Inner` while any handle exists.
+        // SAFETY: `ptr` was initialised by `new` and its block is freed only by the last
+        // handle (in `drop` or `abandon_in_place`); `self` is a live handle, so the `Inner` is
+        // alive for `&self`'s lifetime. Only shared references to it exist while more than one
+        // handle does (the count is a `Cell`).
         unsafe { self.ptr.as_ref() }
     }
 }
@@ -121,7 +124,10 @@ impl<T: Send + fmt::Debug + Abandonable> Drop for LocalArc<T> {
             strong.get()
         };
         if n == 0 {
-            // SAFETY: this was the last handle: nobody else can reach the value or the block.
+            // SAFETY: the count just reached 0, so this was the last handle and nothing else
+            // can reach the value or the block. The value was initialised by `new` and is
+            // dropped exactly once, here; the block came from `pool::alloc` with this very
+            // layout and is not touched again.
             unsafe {
                 core::ptr::drop_in_place(&mut (*self.ptr.as_ptr()).value);
                 pool::free(self.ptr.as_ptr().cast(), Layout::new::<Inner<T>>());
@@ -141,14 +147,21 @@ impl<T: Send + fmt::Debug + Abandonable> fmt::Debug for LocalArc<T> {
 impl<T: Send + fmt::Debug + Abandonable> Abandonable for LocalArc<T> {
     /// As iceoryx2's `SingleThreaded`: the last handle abandons the value, others just let go.
     unsafe fn abandon_in_place(mut this: NonNull<Self>) {
-        // SAFETY: the caller passes a valid handle and forgets it afterwards.
+        // SAFETY: `abandon_in_place`'s contract: `this` points to a valid handle that the
+        // caller does not use (or drop) afterwards, and no other reference to it exists.
         let this = unsafe { this.as_mut() };
         if this.inner().strong.get() == 1 {
+            // SAFETY: the count is 1, so this is the only handle: the value (initialised by
+            // `new`) is abandoned once and never used again, as `T::abandon_in_place` requires,
+            // and the block, from `pool::alloc` with this layout, is returned exactly once.
             unsafe {
                 T::abandon_in_place(NonNull::from_mut(&mut (*this.ptr.as_ptr()).value));
                 pool::free(this.ptr.as_ptr().cast(), Layout::new::<Inner<T>>());
             }
         } else {
+            // SAFETY: other handles exist, so dropping this one only decrements the count (the
+            // value and block stay); `this` is valid and the caller forgets it afterwards, so
+            // it is dropped exactly once.
             unsafe { core::ptr::drop_in_place(this) };
         }
     }
@@ -181,7 +194,10 @@ impl<T: Send + fmt::Debug + Abandonable> ArcSyncPolicy<T> for LocalArc<T> {
             return Err(ArcSyncPolicyCreationError::InsufficientResources);
         };
         let ptr = block.cast::<Inner<T>>();
-        // SAFETY: the block is fresh, large and aligned enough for `Inner<T>`.
+        // SAFETY: `pool::alloc` returned a non-null block that no one else holds, of at least
+        // `size_of::<Inner<T>>()` bytes and aligned to at least `align_of::<Inner<T>>()` (a
+        // size class's block is a power of two ≥ the size, 64-aligned; any other layout comes
+        // from the allocator as asked); `write` initialises it without reading it.
         unsafe {
             ptr.as_ptr().write(Inner {
                 strong: Cell::new(1),
@@ -229,7 +245,10 @@ mod pool {
             for (class, head) in self.heads.iter().enumerate() {
                 let mut p = head.replace(ptr::null_mut());
                 while !p.is_null() {
-                    // SAFETY: every listed block is an unused block of this class.
+                    // SAFETY: every listed block is unused, starts with the `Free` that `free`
+                    // wrote, and was allocated with `block_layout(class)` (blocks of a class
+                    // come only from `alloc`'s `heap::alloc(block_layout(class))`); each is
+                    // unlinked before it is given back, so none is freed twice.
                     unsafe {
                         let next = (*p).next;
                         heap::dealloc(p.cast(), block_layout(class));
@@ -265,21 +284,23 @@ mod pool {
     /// A block for `layout` (non-zero size), or null when the allocator fails.
     pub(super) fn alloc(layout: Layout) -> *mut u8 {
         let Some(class) = class_of(layout) else {
-            // SAFETY: `layout` has a non-zero size (it holds at least a counter).
+            // SAFETY: callers pass a non-zero size (see the doc; the one caller asks for an
+            // `Inner<T>`, which holds a counter), as `heap::alloc` requires.
             return unsafe { heap::alloc(layout) };
         };
         let reused = LISTS
             .try_with(|l| {
                 let head = l.heads[class].get();
                 if !head.is_null() {
-                    // SAFETY: listed blocks are unused and start with a `Free`.
+                    // SAFETY: a listed block is unused, aligned for a `Free` and starts with
+                    // the `Free` that `free` wrote; it is unlinked here, so only we hold it.
                     l.heads[class].set(unsafe { (*head).next });
                 }
                 head
             })
             .unwrap_or(ptr::null_mut());
         if reused.is_null() {
-            // SAFETY: block layouts have a non-zero size.
+            // SAFETY: a class's block layout has a non-zero size (at least 32 B).
             unsafe { heap::alloc(block_layout(class)) }
         } else {
             reused.cast()
@@ -293,12 +314,15 @@ mod pool {
     /// `p` came from `alloc(layout)` and is not used afterwards.
     pub(super) unsafe fn free(p: *mut u8, layout: Layout) {
         let Some(class) = class_of(layout) else {
+            // SAFETY: by the contract `p` came from `alloc(layout)`, which for a layout without
+            // a size class is `heap::alloc(layout)`: it goes back with the same layout, once.
             unsafe { heap::dealloc(p, layout) };
             return;
         };
         let kept = LISTS.try_with(|l| {
             let block = p.cast::<Free>();
-            // SAFETY: the block is ours now, large and aligned enough for a `Free`.
+            // SAFETY: the caller gave the block up (not used afterwards), and a class's block
+            // is at least 32 B and 64-aligned, enough for a `Free`; writing does not read it.
             unsafe {
                 block.write(Free {
                     next: l.heads[class].get(),
@@ -308,6 +332,9 @@ mod pool {
         });
         // During thread exit the lists may be gone: give the block back instead.
         if kept.is_err() {
+            // SAFETY: `p` is a block of `class` (from `alloc(layout)`), and every block of a
+            // class was allocated with `block_layout(class)`; it was not listed, so this is
+            // its only release.
             unsafe { heap::dealloc(p, block_layout(class)) };
         }
     }
@@ -320,6 +347,8 @@ mod pool {
         fn freed_blocks_are_reused_per_size_class() {
             let small = Layout::from_size_align(40, 8).unwrap();
             let a = alloc(small);
+            // SAFETY (here and below): each block goes back with the layout it was allocated
+            // with and is not used afterwards (only its address is compared).
             unsafe { free(a, small) };
             // Same class (33..=64 B): the same block comes back.
             let b = alloc(Layout::from_size_align(64, 16).unwrap());
@@ -350,7 +379,10 @@ mod tests {
     #[derive(Debug)]
     struct Probe(Rc<Cell<u32>>);
 
-    // SAFETY (test only): the probe never leaves its thread.
+    // SAFETY: `Probe` holds an `Rc`, which is not `Send`; `LocalArc` asks `T: Send` only as
+    // iceoryx2's policy trait does. These tests create, clone and drop every probe, its
+    // handles and its `Rc` on the test's own thread, so the `Rc` count is never touched from
+    // two threads.
     unsafe impl Send for Probe {}
 
     impl Drop for Probe {

@@ -1,66 +1,34 @@
-//! The control loop's per-tick IPC calls must not allocate: a counting global allocator
-//! watches a warmed-up publish / notify / receive / drain cycle.
+//! The control loop's per-tick IPC calls must not allocate: the project's counting allocator
+//! (`gaitd_rt::alloc::CountingAlloc`, the one the daemon runs under) watches a warmed-up
+//! publish / notify / receive / drain cycle.
 //!
-//! Counting is per thread (the test harness runs other tests in parallel), switched on by a
-//! thread-local flag. The flag and the counters are const-initialised `Cell`s without a
-//! destructor, so reading them never allocates or registers anything.
+//! It counts only on threads that armed it, into process-wide totals. The test harness runs
+//! this file's tests in parallel, so [`counted`] lets one counted region run at a time: while
+//! it runs, its thread is the only armed one and the change of the totals is its own.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
+use std::sync::Mutex;
 use std::time::Duration;
 
 use gaitd_ipc::{Ipc, Wake};
+use gaitd_rt::alloc::{arm, counts, CountingAlloc};
 use gaitd_schema::{LowCmd, Message, Telemetry};
 
-struct Counting;
-
-thread_local! {
-    static ARMED: Cell<bool> = const { Cell::new(false) };
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-    static FREES: Cell<u64> = const { Cell::new(0) };
-}
-
-fn note(counter: &'static std::thread::LocalKey<Cell<u64>>) {
-    // `try_with`: the allocator also runs while thread-locals are being torn down.
-    if ARMED.try_with(Cell::get).unwrap_or(false) {
-        let _ = counter.try_with(|c| c.set(c.get() + 1));
-    }
-}
-
-// SAFETY: every call forwards to `System` unchanged; counting touches only thread-local cells.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note(&ALLOCS);
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note(&ALLOCS);
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note(&ALLOCS);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        note(&FREES);
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc;
+
+/// Held while a thread is armed: one counted region at a time.
+static COUNTING: Mutex<()> = Mutex::new(());
 
 /// Allocations (alloc, alloc_zeroed, realloc) and frees this thread made while `f` ran.
 fn counted<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
-    ALLOCS.set(0);
-    FREES.set(0);
-    ARMED.set(true);
+    // A test that failed inside a region poisons the lock; the counts are still sound.
+    let _only = COUNTING.lock().unwrap_or_else(|e| e.into_inner());
+    let (allocs, frees) = counts();
+    arm(true);
     let r = f();
-    ARMED.set(false);
-    (r, ALLOCS.get(), FREES.get())
+    arm(false);
+    let (allocs_after, frees_after) = counts();
+    (r, allocs_after - allocs, frees_after - frees)
 }
 
 fn prefix(name: &str) -> String {

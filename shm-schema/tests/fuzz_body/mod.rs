@@ -109,7 +109,7 @@ wire_structs! {
     }
     Telemetry {
         header, tick, deadline_ns, state_seq, wake_latency_ns, period_ns, compute_ns,
-        state_to_cmd_ns, plan_ns, missed_deadlines, stale_state_ticks, rejects, controller_state,
+        state_to_cmd_ns, plan_ns, missed_deadlines, stale_state_ticks, rejects, _pad, controller_state,
         plan_iterations, gait, gait_freq_hz, plan_best_return, plan_mean_return, plan_fallback,
         loop_allocations, plan_action, plan_slack_ns, plan_budget, telemetry_dropped,
     }
@@ -184,6 +184,7 @@ pub fn check_reject(e: &Reject) {
         Reject::WrongKind { got, expected } => assert_ne!(got, expected),
         Reject::StaleSequence { got, last } => assert!(got < last),
         Reject::RepeatedSequence { .. } => {}
+        Reject::ForeignSession { got, current } => assert_ne!(got, current),
     }
 }
 
@@ -241,11 +242,13 @@ pub fn check_message<M: Message + Validate + Wire>(
     accepted
 }
 
-/// One step of a message stream: a valid state whose header moves as `bytes` say.
+/// One step of a message stream: a valid state whose header moves as `bytes` say, received
+/// while the receiver holds the current session live or not.
 struct Step {
     session: u64,
     seq: u64,
     corrupt: bool,
+    live: bool,
 }
 
 fn steps(bytes: &[u8]) -> Vec<Step> {
@@ -264,17 +267,20 @@ fn steps(bytes: &[u8]) -> Vec<Step> {
             session: (flags & 1) as u64,
             seq,
             corrupt: flags & 4 != 0,
+            live: flags & 8 != 0,
         });
     }
     out
 }
 
 /// Feeds a stream of states through one tracker and checks every verdict against the sequence
-/// rules: strictly increasing within a session, anything goes after a session change, and a
-/// rejected message leaves the tracker as it was.
+/// rules: strictly increasing within a session, another session refused while the current one
+/// is live and anything goes after a session change otherwise, and a rejected message leaves
+/// the tracker as it was.
 pub fn check_stream(bytes: &[u8]) {
     let mut t = SeqTracker::new();
     for step in steps(bytes) {
+        t.set_current_live(step.live);
         let mut s = valid_state(step.session);
         s.header.seq = step.seq;
         if step.corrupt {
@@ -295,6 +301,10 @@ pub fn check_stream(bytes: &[u8]) {
         }
         let expected = match before {
             None => Ok(SeqEvent::InOrder),
+            Some((current, _)) if current != step.session && step.live => Err(Reject::ForeignSession {
+                got: step.session,
+                current,
+            }),
             Some((session, _)) if session != step.session => Ok(SeqEvent::NewSession),
             Some((_, last)) if step.seq == last => Err(Reject::RepeatedSequence { seq: last }),
             Some((_, last)) if step.seq < last => Err(Reject::StaleSequence { got: step.seq, last }),

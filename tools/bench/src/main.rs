@@ -15,12 +15,13 @@ mod plans;
 mod roofline;
 
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use gaitd_mlp::{Activation, Kernel};
 use gaitd_planner::PlannerConfig;
+use gaitd_weights::Dreamer;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -120,15 +121,66 @@ fn main() -> Result<()> {
 
     // 1. Peaks.
     let skip = cli.plans_only;
+    let peaks = peak_rows(&mut out, skip);
+    // 2. Kernels.
+    let widest = peaks.iter().filter_map(|p| p.1).fold(0.0, f64::max);
+    kernel_rows(&mut out, &peaks, widest, skip);
+
+    // 3. Plans.
+    let weights_dir = std::env::temp_dir().join(format!("gaitd-bench-weights-{}", std::process::id()));
+    gaitd_weights::write_random(&weights_dir, 1, &gaitd_weights::PAPER_HIDDEN)
+        .context("writing random weights")?;
+    let dreamer = gaitd_weights::load(&weights_dir)?;
+    let profiles = [
+        (PlannerConfig::paper(), cli.paper_plans),
+        (PlannerConfig::realtime(), cli.realtime_plans),
+    ];
+    let rust_p50 = plan_rows(&mut out, &dreamer, &profiles, cli.threads)?;
+
+    // 3b. The roofline of the paper plan with the best kernel.
+    if !skip {
+        roofline_rows(&mut out, &dreamer, widest, &rust_p50)?;
+    }
+
+    // 4. The realtime budget calibrated on this core at 330 Hz, with the widest kernel and
+    // with the portable one, at SCHED_FIFO 80 where permitted (as the daemon does at start-up).
+    calibration_rows(&mut out, &dreamer)?;
+
+    // 5. Deadline overrun with the core slowed while the plan works.
+    if cli.overrun_plans > 0 {
+        overrun_rows(&mut out, &dreamer, cli.overrun_plans, cli.core);
+    }
+
+    // 6. JAX.
+    if !cli.no_jax {
+        jax_rows(&mut out, &cli, &weights_dir, &profiles, &rust_p50)?;
+    }
+    // 7. The widest peak again: on a shared host it moves while the table runs (other
+    // tenants on the same physical core), and this row shows by how much.
+    peak_again_row(&mut out, &peaks);
+    let note = "\nGFLOP/s of a plan: the multiply-adds of the plain algorithm (every policy forward over its whole \
+                30-frame input) × 2 / p50. gaitd factors the policy's first layer by frame and does less work in its \
+                warm start, so its plan figure is an equivalent rate.";
+    println!("{note}");
+    out.push_str(note);
+    out.push('\n');
+    let _ = std::fs::remove_dir_all(&weights_dir);
+    if let Some(path) = &cli.out {
+        std::fs::write(path, &out).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// The FMA peak per vector width (none with `skip`), each with its row.
+fn peak_rows(out: &mut String, skip: bool) -> Vec<(u32, Option<f64>)> {
     let peaks: Vec<(u32, Option<f64>)> = [128, 256, 512]
         .into_iter()
         .filter(|_| !skip)
         .map(|b| (b, peak::fma_peak_gflops(b)))
         .collect();
-    let peak_of = |bits: u32| peaks.iter().find(|p| p.0 == bits).and_then(|p| p.1);
     for (b, p) in &peaks {
         print_row(
-            &mut out,
+            out,
             &Row {
                 what: "FMA peak".into(),
                 by: format!("{b}-bit FMA chains"),
@@ -139,8 +191,13 @@ fn main() -> Result<()> {
             },
         );
     }
+    peaks
+}
 
-    // 2. Kernels.
+/// Every available kernel on the planner's layer shapes (none with `skip`; the scalar one
+/// only on the small batches), against the peak of its width and the widest peak.
+fn kernel_rows(out: &mut String, peaks: &[(u32, Option<f64>)], widest: f64, skip: bool) {
+    let peak_of = |bits: u32| peaks.iter().find(|p| p.0 == bits).and_then(|p| p.1);
     let shapes: [(&str, &[usize], usize); 4] = [
         ("dynamics 85-256-128-73, batch 530", &[85, 256, 128, 73], 530),
         ("dynamics 85-256-128-73, batch 64", &[85, 256, 128, 73], 64),
@@ -151,7 +208,6 @@ fn main() -> Result<()> {
             1,
         ),
     ];
-    let widest = peaks.iter().filter_map(|p| p.1).fold(0.0, f64::max);
     for kernel in [Kernel::Scalar, Kernel::Glam, Kernel::Avx2, Kernel::Avx512] {
         if !kernel.available() {
             continue;
@@ -169,7 +225,7 @@ fn main() -> Result<()> {
             let g = kernels::kernel_gflops(kernel, sizes, Activation::Elu, batch);
             let own = peak_of(bits).map_or("–".into(), |p| format!("{:.0}% of {bits}-bit", 100.0 * g / p));
             print_row(
-                &mut out,
+                out,
                 &Row {
                     what: "MLP kernel".into(),
                     by: kernel.name().into(),
@@ -186,32 +242,34 @@ fn main() -> Result<()> {
             );
         }
     }
+}
 
-    // 3. Plans.
-    let weights_dir = std::env::temp_dir().join(format!("gaitd-bench-weights-{}", std::process::id()));
-    gaitd_weights::write_random(&weights_dir, 1, &gaitd_weights::PAPER_HIDDEN)
-        .context("writing random weights")?;
-    let dreamer = gaitd_weights::load(&weights_dir)?;
-    let profiles = [
-        (PlannerConfig::paper(), cli.paper_plans),
-        (PlannerConfig::realtime(), cli.realtime_plans),
-    ];
-    let describe = |cfg: &PlannerConfig, n: usize| {
-        format!(
-            "{}: H {} N {} M {} Mπ {} ({} sample-steps), {n} plans",
-            cfg.profile,
-            cfg.horizon,
-            cfg.iterations,
-            cfg.samples,
-            cfg.policy_samples,
-            cfg.sample_steps()
-        )
-    };
+/// A plan profile and its plan count, as the table's configuration cell says it.
+fn describe(cfg: &PlannerConfig, n: usize) -> String {
+    format!(
+        "{}: H {} N {} M {} Mπ {} ({} sample-steps), {n} plans",
+        cfg.profile,
+        cfg.horizon,
+        cfg.iterations,
+        cfg.samples,
+        cfg.policy_samples,
+        cfg.sample_steps()
+    )
+}
+
+/// The plan latency of each profile on one thread (and the paper plan on `threads` too).
+/// Returns each profile's p50.
+fn plan_rows(
+    out: &mut String,
+    dreamer: &Dreamer,
+    profiles: &[(PlannerConfig, usize)],
+    threads: usize,
+) -> Result<Vec<(PlannerConfig, f64)>> {
     let mut rust_p50 = Vec::new();
-    for (cfg, n) in &profiles {
-        let r = plans::time_plans(&dreamer, cfg.clone(), *n)?;
+    for (cfg, n) in profiles {
+        let r = plans::time_plans(dreamer, cfg.clone(), *n)?;
         print_row(
-            &mut out,
+            out,
             &Row {
                 what: "plan".into(),
                 by: format!("gaitd ({})", r.kernel),
@@ -229,131 +287,165 @@ fn main() -> Result<()> {
             },
         );
         rust_p50.push((cfg.clone(), r.total.p50));
-        if cfg.profile == "paper" && cli.threads > 1 {
-            let k = cli.threads;
-            let rk = plans::time_plans(
-                &dreamer,
-                PlannerConfig {
-                    threads: k,
-                    ..cfg.clone()
-                },
-                *n,
-            )?;
-            print_row(
-                &mut out,
-                &Row {
-                    what: "plan".into(),
-                    by: format!("gaitd ({}, {} threads)", rk.kernel, rk.threads),
-                    config: describe(cfg, *n),
-                    p50: Some(rk.total.p50),
-                    p99: Some(rk.total.p99),
-                    p999: Some(rk.total.p999),
-                    max: Some(rk.total.max),
-                    gflops: Some(rk.gflops),
-                    detail: format!(
-                        "{:.2}× the 1-thread plan at p50; plans {} the 1-thread plans (same seed); p50 rollouts {:.3} ms",
-                        r.total.p50 / rk.total.p50,
-                        if rk.plans_hash == r.plans_hash { "identical to" } else { "DIFFERENT from" },
-                        rk.rollout.p50
-                    ),
-                    ..Row::default()
-                },
-            );
+        if cfg.profile == "paper" && threads > 1 {
+            threaded_plan_row(out, dreamer, cfg, *n, threads, &r)?;
         }
     }
+    Ok(rust_p50)
+}
 
-    // 3b. The roofline of the paper plan with the best kernel.
-    if !skip {
-        let kernel = Kernel::best();
-        let peak = widest;
-        let chunk = gaitd_planner::Model::new(&dreamer, PlannerConfig::paper())?.chunk_rows();
-        let shapes = roofline::paper_shapes(chunk);
-        let mut per_net: Vec<(&str, f64)> = Vec::new();
-        let mut real_flops = 0.0;
-        let mut separate_first = 0.0;
-        for s in &shapes {
-            let t = roofline::time_layer(kernel, s);
-            if s.net == "dynamics" && s.layer.starts_with("1, steps") {
-                separate_first = t.gflops(s);
+/// The paper plan on `threads` threads, against its 1-thread result `one`.
+fn threaded_plan_row(
+    out: &mut String,
+    dreamer: &Dreamer,
+    cfg: &PlannerConfig,
+    n: usize,
+    threads: usize,
+    one: &plans::PlanResult,
+) -> Result<()> {
+    let rk = plans::time_plans(
+        dreamer,
+        PlannerConfig {
+            threads,
+            ..cfg.clone()
+        },
+        n,
+    )?;
+    print_row(
+        out,
+        &Row {
+            what: "plan".into(),
+            by: format!("gaitd ({}, {} threads)", rk.kernel, rk.threads),
+            config: describe(cfg, n),
+            p50: Some(rk.total.p50),
+            p99: Some(rk.total.p99),
+            p999: Some(rk.total.p999),
+            max: Some(rk.total.max),
+            gflops: Some(rk.gflops),
+            detail: format!(
+                "{:.2}× the 1-thread plan at p50; plans {} the 1-thread plans (same seed); p50 rollouts {:.3} ms",
+                one.total.p50 / rk.total.p50,
+                if rk.plans_hash == one.plans_hash { "identical to" } else { "DIFFERENT from" },
+                rk.rollout.p50
+            ),
+            ..Row::default()
+        },
+    );
+    Ok(())
+}
+
+/// Each layer of the paper plan timed alone with the best kernel, then the whole plan
+/// against the sum of its layers.
+fn roofline_rows(
+    out: &mut String,
+    dreamer: &Dreamer,
+    peak: f64,
+    rust_p50: &[(PlannerConfig, f64)],
+) -> Result<()> {
+    let kernel = Kernel::best();
+    let chunk = gaitd_planner::Model::new(dreamer, PlannerConfig::paper())?.chunk_rows();
+    let shapes = roofline::paper_shapes(chunk);
+    let mut per_net: Vec<(&str, f64)> = Vec::new();
+    let mut real_flops = 0.0;
+    let mut separate_first = 0.0;
+    for s in &shapes {
+        let t = roofline::time_layer(kernel, s);
+        if s.net == "dynamics" && s.layer.starts_with("1, steps") {
+            separate_first = t.gflops(s);
+        }
+        let plan_ms = t.full_s * 1e3 * s.rows_per_plan as f64 / s.batch as f64;
+        real_flops += 2.0 * (s.inputs * s.outputs * s.rows_per_plan) as f64;
+        if s.rows_per_plan > 0 {
+            match per_net.iter_mut().find(|(n, _)| *n == s.net) {
+                Some((_, ms)) => *ms += plan_ms,
+                None => per_net.push((s.net, plan_ms)),
             }
-            let flops = 2.0 * (s.inputs * s.outputs * s.batch) as f64;
-            let act = (t.full_s - t.identity_s).max(0.0) / t.full_s;
-            let pack = t.pack_s / t.full_s;
-            let pad = (t.padded_outputs - s.outputs) as f64 / t.padded_outputs as f64;
-            let fma_loop =
-                flops * t.padded_outputs as f64 / s.outputs as f64 / (t.identity_s - t.pack_s).max(1e-12)
-                    * 1e-9;
-            let plan_ms = t.full_s * 1e3 * s.rows_per_plan as f64 / s.batch as f64;
-            real_flops += 2.0 * (s.inputs * s.outputs * s.rows_per_plan) as f64;
+        }
+        print_row(
+            out,
+            &roofline_layer_row(kernel, s, &t, peak, plan_ms, separate_first),
+        );
+    }
+    if let Some((_, p50)) = rust_p50.iter().find(|(c, _)| c.profile == "paper") {
+        let layers: f64 = per_net.iter().map(|(_, ms)| ms).sum();
+        let parts: Vec<String> = per_net.iter().map(|(n, ms)| format!("{n} {ms:.1}")).collect();
+        let real = real_flops / (p50 * 1e-3) * 1e-9;
+        print_row(
+            out,
+            &Row {
+                what: "roofline".into(),
+                by: kernel.name().into(),
+                config: "whole paper plan, 1 thread: its layers timed alone against the plan".into(),
+                p50: Some(*p50),
+                gflops: Some(real),
+                peak_share: format!("{:.0}%", 100.0 * real / peak),
+                detail: format!(
+                    "the layers above add up to {layers:.1} ms ({:.0}% of the plan: {}); the other {:.1} ms ({:.0}%) is sampling, grounding, normalising, returns, the warm start's first layer and the refit",
+                    100.0 * layers / p50,
+                    parts.join(", "),
+                    p50 - layers,
+                    100.0 * (p50 - layers) / p50
+                ),
+                ..Row::default()
+            },
+        );
+    }
+    Ok(())
+}
+
+/// One layer's roofline row: where its time goes (activation, packing, padding, the FMA
+/// loop), where its weights live, and its share of a paper plan (`plan_ms`), or for a lever
+/// not used its rate against the separate first layers (`separate_first`).
+fn roofline_layer_row(
+    kernel: Kernel,
+    s: &roofline::Shape,
+    t: &roofline::LayerTiming,
+    peak: f64,
+    plan_ms: f64,
+    separate_first: f64,
+) -> Row {
+    let flops = 2.0 * (s.inputs * s.outputs * s.batch) as f64;
+    let act = (t.full_s - t.identity_s).max(0.0) / t.full_s;
+    let pack = t.pack_s / t.full_s;
+    let pad = (t.padded_outputs - s.outputs) as f64 / t.padded_outputs as f64;
+    let fma_loop =
+        flops * t.padded_outputs as f64 / s.outputs as f64 / (t.identity_s - t.pack_s).max(1e-12) * 1e-9;
+    let weights = 4 * s.inputs * t.padded_outputs;
+    Row {
+        what: "roofline".into(),
+        by: kernel.name().into(),
+        config: format!(
+            "{} layer {}: {}→{} {:?}, batch {}",
+            s.net, s.layer, s.inputs, s.outputs, s.activation, s.batch
+        ),
+        p50: Some(t.full_s * 1e3),
+        gflops: Some(t.gflops(s)),
+        peak_share: format!("{:.0}%", 100.0 * t.gflops(s) / peak),
+        detail: format!(
+            "time: activation {:.0}%, packing {:.0}%, padding {:.0}%; FMA loop at {:.0}% of peak; weights {} KiB in {}; {}",
+            100.0 * act,
+            100.0 * pack,
+            100.0 * pad * (1.0 - act - pack),
+            100.0 * fma_loop / peak,
+            weights / 1024,
+            roofline::cache_level_holding(weights),
             if s.rows_per_plan > 0 {
-                match per_net.iter_mut().find(|(n, _)| *n == s.net) {
-                    Some((_, ms)) => *ms += plan_ms,
-                    None => per_net.push((s.net, plan_ms)),
-                }
+                format!("{plan_ms:.1} ms per paper plan")
+            } else {
+                format!(
+                    "{:.1} GFLOP/s against {:.1} for the two 85→256 products apart",
+                    t.gflops(s),
+                    separate_first
+                )
             }
-            let weights = 4 * s.inputs * t.padded_outputs;
-            print_row(
-                &mut out,
-                &Row {
-                    what: "roofline".into(),
-                    by: kernel.name().into(),
-                    config: format!(
-                        "{} layer {}: {}→{} {:?}, batch {}",
-                        s.net, s.layer, s.inputs, s.outputs, s.activation, s.batch
-                    ),
-                    p50: Some(t.full_s * 1e3),
-                    gflops: Some(t.gflops(s)),
-                    peak_share: format!("{:.0}%", 100.0 * t.gflops(s) / peak),
-                    detail: format!(
-                        "time: activation {:.0}%, packing {:.0}%, padding {:.0}%; FMA loop at {:.0}% of peak; weights {} KiB in {}; {}",
-                        100.0 * act,
-                        100.0 * pack,
-                        100.0 * pad * (1.0 - act - pack),
-                        100.0 * fma_loop / peak,
-                        weights / 1024,
-                        roofline::cache_level_holding(weights),
-                        if s.rows_per_plan > 0 {
-                            format!("{plan_ms:.1} ms per paper plan")
-                        } else {
-                            format!(
-                                "{:.1} GFLOP/s against {:.1} for the two 85→256 products apart",
-                                t.gflops(s),
-                                separate_first
-                            )
-                        }
-                    ),
-                    ..Row::default()
-                },
-            );
-        }
-        if let Some((_, p50)) = rust_p50.iter().find(|(c, _)| c.profile == "paper") {
-            let layers: f64 = per_net.iter().map(|(_, ms)| ms).sum();
-            let parts: Vec<String> = per_net.iter().map(|(n, ms)| format!("{n} {ms:.1}")).collect();
-            let real = real_flops / (p50 * 1e-3) * 1e-9;
-            print_row(
-                &mut out,
-                &Row {
-                    what: "roofline".into(),
-                    by: kernel.name().into(),
-                    config: "whole paper plan, 1 thread: its layers timed alone against the plan".into(),
-                    p50: Some(*p50),
-                    gflops: Some(real),
-                    peak_share: format!("{:.0}%", 100.0 * real / peak),
-                    detail: format!(
-                        "the layers above add up to {layers:.1} ms ({:.0}% of the plan: {}); the other {:.1} ms ({:.0}%) is sampling, grounding, normalising, returns, the warm start's first layer and the refit",
-                        100.0 * layers / p50,
-                        parts.join(", "),
-                        p50 - layers,
-                        100.0 * (p50 - layers) / p50
-                    ),
-                    ..Row::default()
-                },
-            );
-        }
+        ),
+        ..Row::default()
     }
+}
 
-    // 4. The realtime budget calibrated on this core at 330 Hz, with the widest kernel and
-    // with the portable one, at SCHED_FIFO 80 where permitted (as the daemon does at start-up).
+/// The realtime budget calibrated at 330 Hz with the widest and the portable kernel, at
+/// SCHED_FIFO 80 where permitted; back to normal priority after.
+fn calibration_rows(out: &mut String, dreamer: &Dreamer) -> Result<()> {
     let period_ns = 1_000_000_000 / 330;
     let fifo = overrun::set_fifo(80);
     for kernel in ["auto", "glam"] {
@@ -361,18 +453,18 @@ fn main() -> Result<()> {
             kernel: kernel.into(),
             ..PlannerConfig::realtime()
         };
-        let model = gaitd_planner::Model::new(&dreamer, cfg)?;
+        let model = gaitd_planner::Model::new(dreamer, cfg)?;
         let spec =
             gaitd_planner::CalibrationSpec::for_period(period_ns, gaitd_planner::DEFAULT_CALIBRATION_SHARE);
         let pace = gaitd_planner::calibrate::Pacing {
-            now: gaitd_ipc::monotonic_ns,
-            sleep_until: gaitd_ipc::sleep_until,
+            now: gaitd_rt::monotonic_ns,
+            sleep_until: gaitd_rt::sleep_until,
         };
         let c = gaitd_planner::calibrate::calibrate(&model, &plans::observation(), &spec, pace)?;
         let t = c.timing();
         let b = c.budget();
         print_row(
-            &mut out,
+            out,
             &Row {
                 what: "calibration".into(),
                 by: format!("gaitd ({})", c.kernel),
@@ -401,91 +493,102 @@ fn main() -> Result<()> {
     }
 
     overrun::set_normal();
+    Ok(())
+}
 
-    // 5. Deadline overrun with the core slowed while the plan works.
-    if cli.overrun_plans > 0 {
-        let cfg = PlannerConfig::paper();
-        let variants = [
-            (8192, 1.5, "checked once per rollout step, 1.5× reserve ([D])"),
-            (
-                0,
-                cfg.deadline_safety,
-                "checked before every chunk of rows, 4× reserve",
-            ),
-        ];
-        for (chunk, safety, how) in variants {
-            let cfg = PlannerConfig {
-                deadline_safety: safety,
-                ..cfg.clone()
-            };
-            match overrun::measure(&dreamer, &cfg, chunk, cli.overrun_plans, cli.core) {
-                Ok(r) => print_row(
-                    &mut out,
-                    &Row {
-                        what: "deadline overrun".into(),
-                        by: format!("deadline {how}"),
-                        config: format!(
-                            "paper budget (steps of {} rows{}), deadline at 60 % of the plan, core slowed in bursts, {} plans",
-                            cfg.samples,
-                            if chunk == 0 { format!(", chunks of {}", r.chunk_rows) } else { String::new() },
-                            r.plans
-                        ),
-                        p50: Some(r.overrun.p50),
-                        p99: Some(r.overrun.p99),
-                        p999: Some(r.overrun.p999),
-                        max: Some(r.overrun.max),
-                        detail: format!(
-                            "end − deadline; {} of {} plans ended late, {} by more than the daemon's 0.3 ms plan margin",
-                            r.late, r.plans, r.past_margin
-                        ),
-                        ..Row::default()
-                    },
-                ),
-                Err(e) => println!("deadline overrun: skipped ({e})"),
-            }
-        }
-    }
-
-    // 6. JAX.
-    if !cli.no_jax {
-        if !cli.jax_python.exists() {
-            bail!(
-                "{} not found: run tools/bench/jax/setup.sh first (or pass --no-jax)",
-                cli.jax_python.display()
-            );
-        }
-        for (cfg, n) in &profiles {
-            let n = (*n).min(if cfg.profile == "paper" { 60 } else { 1000 });
-            let j = plans::jax(&cli.jax_python, &weights_dir, cfg, n, cli.core)?;
-            let ours = rust_p50
-                .iter()
-                .find(|(c, _)| c.profile == cfg.profile)
-                .map(|(_, p)| *p);
-            print_row(
-                &mut out,
+/// The paper plan's deadline overrun with the core slowed in bursts, with the deadline
+/// checked per rollout step and per chunk; a variant that cannot run is skipped with a line.
+fn overrun_rows(out: &mut String, dreamer: &Dreamer, plans: usize, core: usize) {
+    let cfg = PlannerConfig::paper();
+    let variants = [
+        (8192, 1.5, "checked once per rollout step, 1.5× reserve ([D])"),
+        (
+            0,
+            cfg.deadline_safety,
+            "checked before every chunk of rows, 4× reserve",
+        ),
+    ];
+    for (chunk, safety, how) in variants {
+        let cfg = PlannerConfig {
+            deadline_safety: safety,
+            ..cfg.clone()
+        };
+        match overrun::measure(dreamer, &cfg, chunk, plans, core) {
+            Ok(r) => print_row(
+                out,
                 &Row {
-                    what: "plan".into(),
-                    by: format!("JAX {} (jit, CPU)", j.version),
-                    config: describe(cfg, n),
-                    p50: Some(j.p50),
-                    p99: Some(j.p99),
-                    p999: Some(j.p999),
-                    max: Some(j.max),
-                    gflops: Some(j.gflops),
-                    detail: ours.map_or(String::new(), |o| {
-                        format!("gaitd is {:.2}× faster at p50", j.p50 / o)
-                    }),
+                    what: "deadline overrun".into(),
+                    by: format!("deadline {how}"),
+                    config: format!(
+                        "paper budget (steps of {} rows{}), deadline at 60 % of the plan, core slowed in bursts, {} plans",
+                        cfg.samples,
+                        if chunk == 0 { format!(", chunks of {}", r.chunk_rows) } else { String::new() },
+                        r.plans
+                    ),
+                    p50: Some(r.overrun.p50),
+                    p99: Some(r.overrun.p99),
+                    p999: Some(r.overrun.p999),
+                    max: Some(r.overrun.max),
+                    detail: format!(
+                        "end − deadline; {} of {} plans ended late, {} by more than the daemon's 0.3 ms plan margin",
+                        r.late, r.plans, r.past_margin
+                    ),
                     ..Row::default()
                 },
-            );
+            ),
+            Err(e) => println!("deadline overrun: skipped ({e})"),
         }
     }
-    // 7. The widest peak again: on a shared host it moves while the table runs (other
-    // tenants on the same physical core), and this row shows by how much.
+}
+
+/// The same plans in jit-compiled JAX on the same core, against gaitd's p50.
+fn jax_rows(
+    out: &mut String,
+    cli: &Cli,
+    weights_dir: &Path,
+    profiles: &[(PlannerConfig, usize)],
+    rust_p50: &[(PlannerConfig, f64)],
+) -> Result<()> {
+    if !cli.jax_python.exists() {
+        bail!(
+            "{} not found: run tools/bench/jax/setup.sh first (or pass --no-jax)",
+            cli.jax_python.display()
+        );
+    }
+    for (cfg, n) in profiles {
+        let n = (*n).min(if cfg.profile == "paper" { 60 } else { 1000 });
+        let j = plans::jax(&cli.jax_python, weights_dir, cfg, n, cli.core)?;
+        let ours = rust_p50
+            .iter()
+            .find(|(c, _)| c.profile == cfg.profile)
+            .map(|(_, p)| *p);
+        print_row(
+            out,
+            &Row {
+                what: "plan".into(),
+                by: format!("JAX {} (jit, CPU)", j.version),
+                config: describe(cfg, n),
+                p50: Some(j.p50),
+                p99: Some(j.p99),
+                p999: Some(j.p999),
+                max: Some(j.max),
+                gflops: Some(j.gflops),
+                detail: ours.map_or(String::new(), |o| {
+                    format!("gaitd is {:.2}× faster at p50", j.p50 / o)
+                }),
+                ..Row::default()
+            },
+        );
+    }
+    Ok(())
+}
+
+/// The widest measured peak again, as a share of its value at the start.
+fn peak_again_row(out: &mut String, peaks: &[(u32, Option<f64>)]) {
     if let Some(&(bits, Some(first))) = peaks.iter().rev().find(|p| p.1.is_some()) {
         let again = peak::fma_peak_gflops(bits);
         print_row(
-            &mut out,
+            out,
             &Row {
                 what: "FMA peak".into(),
                 by: format!("{bits}-bit FMA chains"),
@@ -497,15 +600,4 @@ fn main() -> Result<()> {
             },
         );
     }
-    let note = "\nGFLOP/s of a plan: the multiply-adds of the plain algorithm (every policy forward over its whole \
-                30-frame input) × 2 / p50. gaitd factors the policy's first layer by frame and does less work in its \
-                warm start, so its plan figure is an equivalent rate.";
-    println!("{note}");
-    out.push_str(note);
-    out.push('\n');
-    let _ = std::fs::remove_dir_all(&weights_dir);
-    if let Some(path) = &cli.out {
-        std::fs::write(path, &out).with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
 }

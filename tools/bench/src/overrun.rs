@@ -68,18 +68,18 @@ fn disturb(core: usize, stop: &AtomicBool) {
     // SAFETY: PR_SET_TIMERSLACK takes a plain integer and affects only this thread: its
     // 20 µs sleeps must be 20 µs, not the default 50 µs of slack more.
     unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) };
-    gaitd_planner::monotonic_ns(); // warm the vDSO
+    gaitd_rt::monotonic_ns(); // warm the vDSO
     let mut rng = 0x9e37_79b9_7f4a_7c15u64;
     let spin = |ns: u64| {
-        let end = gaitd_planner::monotonic_ns() + ns;
-        while gaitd_planner::monotonic_ns() < end {
+        let end = gaitd_rt::monotonic_ns() + ns;
+        while gaitd_rt::monotonic_ns() < end {
             std::hint::spin_loop();
         }
     };
     while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(std::time::Duration::from_micros(4_000 + next(&mut rng) % 16_000));
-        let burst_end = gaitd_planner::monotonic_ns() + 1_000_000 + next(&mut rng) % 5_000_000;
-        while gaitd_planner::monotonic_ns() < burst_end {
+        let burst_end = gaitd_rt::monotonic_ns() + 1_000_000 + next(&mut rng) % 5_000_000;
+        while gaitd_rt::monotonic_ns() < burst_end {
             spin(20_000);
             std::thread::sleep(std::time::Duration::from_micros(20));
         }
@@ -132,7 +132,7 @@ pub fn measure(
     let mut overrun = Vec::with_capacity(plans);
     for _ in 0..plans {
         model.push_observation(&mut ws, &mut o);
-        let deadline = gaitd_planner::monotonic_ns() + budget_ns;
+        let deadline = gaitd_rt::monotonic_ns() + budget_ns;
         let out = model.plan(&mut ws, &input(&o, deadline));
         overrun.push(-out.slack_ns);
         // Idle as long as the plan worked: the bursts fall at other points of the next plan,

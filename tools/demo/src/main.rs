@@ -6,13 +6,13 @@
 //! of transport over the walk. Exits non-zero on a fall (or, with `--mode stand`, if the robot
 //! did not stand within tolerance).
 
-use std::path::PathBuf;
-use std::process::{Child, Command, ExitCode, Stdio};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitCode, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use gaitd_ipc::Ipc;
+use gaitd_ipc::{Ipc, Subscriber};
 use gaitd_schema::{SimTruth, Telemetry, Validate};
 
 #[derive(Parser, Debug)]
@@ -137,7 +137,74 @@ fn main() -> ExitCode {
     }
 }
 
+/// One simulator-truth sample: (sim time, trunk height, fallen, forward speed in the heading
+/// frame, power).
+type TruthRow = (f64, f64, u32, f64, f64);
+
 fn run() -> Result<bool> {
+    let (cli, cfg) = parse_cli()?;
+    let target = cfg.stand.height_m as f64;
+    let walking = cli.mode != "stand";
+    let bin_dir = match &cli.bin_dir {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()?
+            .parent()
+            .context("binary directory")?
+            .to_path_buf(),
+    };
+    let prefix = format!("gaitd-demo-{}", std::process::id());
+    // Subscribe before anything runs so the observer misses nothing.
+    let ipc = Ipc::new(&prefix, "gaitd-demo")?;
+    let truth_sub = ipc.subscriber::<SimTruth>()?;
+    let telemetry_sub = ipc.subscriber::<Telemetry>()?;
+
+    let mut daemon = spawn_daemon(&cli, &bin_dir, &prefix)?;
+    let generated = std::env::temp_dir().join(format!("{prefix}.toml"));
+    let mut sim = spawn_sim(&cli, &bin_dir, &prefix, &generated, walking)?;
+    println!(
+        "gaitd-demo: simulator and daemon running {} for {} s of simulated time (prefix {prefix})",
+        if cli.lockstep {
+            "in lockstep"
+        } else {
+            "in real time"
+        },
+        cli.duration
+    );
+
+    let (truth, telemetry, sim_status) = watch(&cli, &truth_sub, &telemetry_sub, &mut sim)?;
+    let d = daemon.0.take().unwrap();
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(d.id() as i32, libc::SIGTERM) };
+    let daemon_out = d.wait_with_output()?;
+    let sim_out = sim.0.take().unwrap().wait_with_output()?;
+    let _ = std::fs::remove_file(&generated);
+    print!("\n{}", String::from_utf8_lossy(&sim_out.stdout));
+    print!("{}", String::from_utf8_lossy(&daemon_out.stdout));
+    if !sim_status.success() || !daemon_out.status.success() {
+        bail!(
+            "simulator exited {sim_status}, daemon exited {}",
+            daemon_out.status
+        );
+    }
+
+    // The observer's own verdict.
+    let fallen = truth.iter().any(|t| t.2 != 0);
+    print_timing(&telemetry, cfg.rate_hz);
+    if walking {
+        return Ok(walk_report(
+            &cli,
+            &truth,
+            &telemetry,
+            cfg.robot_mass_kg as f64,
+            fallen,
+        ));
+    }
+    Ok(stand_verdict(&cli, &truth, target, fallen))
+}
+
+/// The command line, checked, with the default config of the mode filled in, and the daemon
+/// config it names.
+fn parse_cli() -> Result<(Cli, gaitd::config::Config)> {
     let cli = Cli::parse();
     if !(cli.duration.is_finite() && cli.duration > cli.window && cli.window > 0.0) {
         bail!("--duration must be longer than --window (both positive seconds)");
@@ -151,9 +218,7 @@ fn run() -> Result<bool> {
         Some(p) => gaitd::config::Config::from_file(p)?,
         None => gaitd::config::Config::default(),
     };
-    let target = cfg.stand.height_m as f64;
-    let walking = cli.mode != "stand";
-    if walking {
+    if cli.mode != "stand" {
         if cli.gait.len() != 3 || !cli.gait.iter().all(|g| g.is_finite() && (0.0..1.0).contains(g)) {
             bail!("--gait takes three values in [0, 1)");
         }
@@ -168,21 +233,12 @@ fn run() -> Result<bool> {
             bail!("--ramp-to must be in [0, 2.5] m/s and --ramp-s > 0");
         }
     }
-    let bin_dir = match &cli.bin_dir {
-        Some(d) => d.clone(),
-        None => std::env::current_exe()?
-            .parent()
-            .context("binary directory")?
-            .to_path_buf(),
-    };
-    let prefix = format!("gaitd-demo-{}", std::process::id());
-    // Subscribe before anything runs so the observer misses nothing.
-    let ipc = Ipc::new(&prefix, "gaitd-demo")?;
-    let truth_sub = ipc.subscriber::<SimTruth>()?;
-    let telemetry_sub = ipc.subscriber::<Telemetry>()?;
+    Ok((cli, cfg))
+}
 
+fn spawn_daemon(cli: &Cli, bin_dir: &Path, prefix: &str) -> Result<Reaped> {
     let mut daemon_cmd = Command::new(bin_dir.join("gaitd"));
-    daemon_cmd.args(["--prefix", &prefix, "--mode", &cli.mode]);
+    daemon_cmd.args(["--prefix", prefix, "--mode", &cli.mode]);
     if cli.lockstep {
         daemon_cmd.arg("--lockstep");
     }
@@ -195,43 +251,45 @@ fn run() -> Result<bool> {
     if let Some(c) = &cli.config {
         daemon_cmd.arg("--config").arg(c);
     }
-    let mut daemon = Reaped(Some(
+    Ok(Reaped(Some(
         daemon_cmd
             .stdout(Stdio::piped())
             .spawn()
             .context("starting gaitd (run `make build` first)")?,
-    ));
+    )))
+}
+
+/// Starts the simulator on `--scenario`, or walking on the ramp scenario written to
+/// `generated`.
+fn spawn_sim(cli: &Cli, bin_dir: &Path, prefix: &str, generated: &Path, walking: bool) -> Result<Reaped> {
     let mut sim_cmd = Command::new(bin_dir.join("gaitd-sim"));
-    sim_cmd.args(["--prefix", &prefix, "--duration", &cli.duration.to_string()]);
+    sim_cmd.args(["--prefix", prefix, "--duration", &cli.duration.to_string()]);
     if cli.lockstep {
         sim_cmd.arg("--lockstep");
     }
-    let generated = std::env::temp_dir().join(format!("{prefix}.toml"));
     if let Some(s) = &cli.scenario {
         sim_cmd.arg("--scenario").arg(s);
     } else if walking {
-        std::fs::write(&generated, ramp_scenario(&cli))
-            .with_context(|| format!("{}", generated.display()))?;
-        sim_cmd.arg("--scenario").arg(&generated);
+        std::fs::write(generated, ramp_scenario(cli)).with_context(|| format!("{}", generated.display()))?;
+        sim_cmd.arg("--scenario").arg(generated);
     }
-    let mut sim = Reaped(Some(
+    Ok(Reaped(Some(
         sim_cmd
             .stdout(Stdio::piped())
             .spawn()
             .context("starting gaitd-sim")?,
-    ));
-    println!(
-        "gaitd-demo: simulator and daemon running {} for {} s of simulated time (prefix {prefix})",
-        if cli.lockstep {
-            "in lockstep"
-        } else {
-            "in real time"
-        },
-        cli.duration
-    );
+    )))
+}
 
-    // (sim time, trunk height, fallen, forward speed in the heading frame, power).
-    let mut truth: Vec<(f64, f64, u32, f64, f64)> = Vec::with_capacity(16384);
+/// Records the valid truth and telemetry until the simulator exits (its status), or fails
+/// if it runs well past its duration.
+fn watch(
+    cli: &Cli,
+    truth_sub: &Subscriber<SimTruth>,
+    telemetry_sub: &Subscriber<Telemetry>,
+    sim: &mut Reaped,
+) -> Result<(Vec<TruthRow>, Vec<Telemetry>, ExitStatus)> {
+    let mut truth: Vec<TruthRow> = Vec::with_capacity(16384);
     let mut telemetry: Vec<Telemetry> = Vec::with_capacity(8192);
     // Lockstep runs as fast as the plans allow: up to 0.2 s of wall time per tick.
     let wall = if cli.lockstep {
@@ -263,35 +321,11 @@ fn run() -> Result<bool> {
         }
         std::thread::sleep(Duration::from_millis(2));
     };
-    let d = daemon.0.take().unwrap();
-    // SAFETY: kill(2) on our own child.
-    unsafe { libc::kill(d.id() as i32, libc::SIGTERM) };
-    let daemon_out = d.wait_with_output()?;
-    let sim_out = sim.0.take().unwrap().wait_with_output()?;
-    let _ = std::fs::remove_file(&generated);
-    print!("\n{}", String::from_utf8_lossy(&sim_out.stdout));
-    print!("{}", String::from_utf8_lossy(&daemon_out.stdout));
-    if !sim_status.success() || !daemon_out.status.success() {
-        bail!(
-            "simulator exited {sim_status}, daemon exited {}",
-            daemon_out.status
-        );
-    }
+    Ok((truth, telemetry, sim_status))
+}
 
-    // The observer's own verdict.
-    let end = truth.last().map(|t| t.0).unwrap_or(0.0);
-    let window: Vec<f64> = truth
-        .iter()
-        .filter(|t| t.0 >= end - cli.window)
-        .map(|t| t.1)
-        .collect();
-    let fallen = truth.iter().any(|t| t.2 != 0);
-    let (min, max) = window
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), z| {
-            (a.min(*z), b.max(*z))
-        });
-    let mean = window.iter().sum::<f64>() / window.len().max(1) as f64;
+/// The daemon's rate and its timing percentiles, from its telemetry.
+fn print_timing(telemetry: &[Telemetry], rate_hz: f64) {
     let ticks = telemetry.len();
     let span_s = match (telemetry.first(), telemetry.last()) {
         (Some(a), Some(b)) => b.header.stamp_ns.saturating_sub(a.header.stamp_ns) as f64 * 1e-9,
@@ -316,7 +350,7 @@ fn run() -> Result<bool> {
         } else {
             0.0
         },
-        cfg.rate_hz
+        rate_hz
     );
     println!(
         "  {:<18} {:>9} {:>9} {:>9} {:>9}",
@@ -336,15 +370,23 @@ fn run() -> Result<bool> {
             percentile(v, 1.0)
         );
     }
-    if walking {
-        return Ok(walk_report(
-            &cli,
-            &truth,
-            &telemetry,
-            cfg.robot_mass_kg as f64,
-            fallen,
-        ));
-    }
+}
+
+/// `--mode stand`: the trunk height over the last `--window` within `--tolerance` of the
+/// target, and no fall.
+fn stand_verdict(cli: &Cli, truth: &[TruthRow], target: f64, fallen: bool) -> bool {
+    let end = truth.last().map(|t| t.0).unwrap_or(0.0);
+    let window: Vec<f64> = truth
+        .iter()
+        .filter(|t| t.0 >= end - cli.window)
+        .map(|t| t.1)
+        .collect();
+    let (min, max) = window
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), z| {
+            (a.min(*z), b.max(*z))
+        });
+    let mean = window.iter().sum::<f64>() / window.len().max(1) as f64;
     let ok = !window.is_empty()
         && !fallen
         && (min - target).abs() <= cli.tolerance
@@ -355,18 +397,12 @@ fn run() -> Result<bool> {
         cli.tolerance,
         if ok { "PASS" } else { "FAIL" }
     );
-    Ok(ok)
+    ok
 }
 
 /// Per second of the walk: commanded and actual speed, the gait vector in force (the
 /// planner's choice in mppi), mean power; then the CoT over the walk. True if it stayed up.
-fn walk_report(
-    cli: &Cli,
-    truth: &[(f64, f64, u32, f64, f64)],
-    telemetry: &[Telemetry],
-    mass: f64,
-    fallen: bool,
-) -> bool {
+fn walk_report(cli: &Cli, truth: &[TruthRow], telemetry: &[Telemetry], mass: f64, fallen: bool) -> bool {
     use gaitd_schema::controller_state::WALKING;
     let first_walk = telemetry.iter().position(|t| t.controller_state == WALKING);
     println!(
@@ -400,39 +436,7 @@ fn walk_report(
             v_sum += rows.iter().map(|t| t.3).sum::<f64>();
             n += rows.len();
         }
-        // Telemetry ticks of this second, counted from the first WALKING tick.
-        let gait = first_walk.and_then(|f| {
-            let from = f + ((a - cli.walk_at).max(0.0) * 330.0) as usize;
-            let tl: Vec<&Telemetry> = telemetry
-                .iter()
-                .skip(from)
-                .take(330)
-                .filter(|t| t.controller_state == WALKING)
-                .collect();
-            (!tl.is_empty()).then(|| {
-                let m = tl.len() as f32;
-                // Phase offsets live on the circle (0.98 is next to 0.02): their circular mean.
-                let g: [f32; 4] = std::array::from_fn(|i| {
-                    if i < 3 {
-                        let tau = std::f32::consts::TAU;
-                        let (s, c) = tl.iter().fold((0.0, 0.0), |(s, c), t| {
-                            (s + (tau * t.gait[i]).sin(), c + (tau * t.gait[i]).cos())
-                        });
-                        // Rounded for printing: 0.999 shows as 0.00, not 1.00.
-                        let r = ((s.atan2(c) / tau).rem_euclid(1.0) * 100.0).round() / 100.0;
-                        if r >= 1.0 {
-                            r - 1.0
-                        } else {
-                            r
-                        }
-                    } else {
-                        tl.iter().map(|t| t.gait_freq_hz).sum::<f32>() / m
-                    }
-                });
-                g
-            })
-        });
-        let g = gait.map_or("—".to_string(), |g| {
+        let g = second_gait(cli, telemetry, first_walk, a).map_or("—".to_string(), |g| {
             format!("{:.2} {:.2} {:.2}  {:>5.2}", g[0], g[1], g[2], g[3])
         });
         println!(
@@ -461,4 +465,45 @@ fn walk_report(
         None => println!("  PASS: the robot stayed up"),
     }
     fell_at.is_none() && !fallen
+}
+
+/// The gait in force over the second starting at `a` (θ1, θ2, θ3, frequency), from the
+/// telemetry ticks of that second counted from the first WALKING tick `first_walk`; None if
+/// none of them walked.
+fn second_gait(cli: &Cli, telemetry: &[Telemetry], first_walk: Option<usize>, a: f64) -> Option<[f32; 4]> {
+    use gaitd_schema::controller_state::WALKING;
+    let f = first_walk?;
+    let from = f + ((a - cli.walk_at).max(0.0) * 330.0) as usize;
+    let tl: Vec<&Telemetry> = telemetry
+        .iter()
+        .skip(from)
+        .take(330)
+        .filter(|t| t.controller_state == WALKING)
+        .collect();
+    if tl.is_empty() {
+        return None;
+    }
+    let m = tl.len() as f32;
+    Some(std::array::from_fn(|i| {
+        if i < 3 {
+            circular_mean_offset(&tl, i)
+        } else {
+            tl.iter().map(|t| t.gait_freq_hz).sum::<f32>() / m
+        }
+    }))
+}
+
+/// Phase offset `i` of the gait over `tl`: offsets live on the circle (0.98 is next to
+/// 0.02), so their circular mean, rounded for printing (0.999 shows as 0.00, not 1.00).
+fn circular_mean_offset(tl: &[&Telemetry], i: usize) -> f32 {
+    let tau = std::f32::consts::TAU;
+    let (s, c) = tl.iter().fold((0.0, 0.0), |(s, c), t| {
+        (s + (tau * t.gait[i]).sin(), c + (tau * t.gait[i]).cos())
+    });
+    let r = ((s.atan2(c) / tau).rem_euclid(1.0) * 100.0).round() / 100.0;
+    if r >= 1.0 {
+        r - 1.0
+    } else {
+        r
+    }
 }

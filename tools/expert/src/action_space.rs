@@ -6,7 +6,7 @@
 //! a = (q_des − q_nominal)/scale, clipped to ±clip. Within the tick the motor law keeps running
 //! on the changing (q, dq), so the applied torque drifts from τ: `episode` measures by how much.
 
-use gaitd_schema::go1::{JOINT_MAX, JOINT_MIN, KD_MAX, KP_MAX};
+use gaitd_go1::{JOINT_MAX, JOINT_MIN, KD_MAX, KP_MAX};
 use gaitd_schema::{motor_mode, LowCmd, Message, NUM_JOINTS};
 use serde::{Deserialize, Serialize};
 

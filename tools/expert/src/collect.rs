@@ -477,10 +477,10 @@ impl Columns {
             let view = TensorView::new(dt, shape, bytes).map_err(|e| format!("tensor {name}: {e}"))?;
             views.push((name, view));
         }
-        let tmp = path.with_extension("partial");
-        safetensors::serialize_to_file(views, Some(meta), &tmp)
-            .map_err(|e| format!("{}: {e}", tmp.display()))?;
-        std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))
+        gaitd_service::files::write_atomic_via(path, |tmp| {
+            safetensors::serialize_to_file(views, Some(meta), tmp).map_err(std::io::Error::other)
+        })
+        .map_err(|e| e.to_string())
     }
 }
 

@@ -6,8 +6,8 @@
 //! the IMU quaternion and gyro from `LowState`; base position and world linear velocity from
 //! `SimTruth`. It does not read contact sensors or foot forces: contacts follow the gait clock.
 
-use gaitd::kinematics::{foot_jacobian, foot_position, side};
-use gaitd_schema::go1::{FOOT_RADIUS, HIP_OFFSETS, JOINT_MAX, JOINT_MIN, TORQUE_LIMIT};
+use gaitd_go1::kinematics::{foot_jacobian, foot_position, side};
+use gaitd_go1::{FOOT_RADIUS, HIP_OFFSETS, JOINT_MAX, JOINT_MIN, TORQUE_LIMIT};
 use gaitd_schema::{motor_mode, LowCmd, LowState, Message, SimTruth, NUM_JOINTS, NUM_LEGS};
 use glam::{DMat3, DQuat, DVec3, EulerRot};
 use serde::{Deserialize, Serialize};

@@ -18,16 +18,16 @@ pub use expert::{Command, Expert, ExpertConfig, Observation, Output};
 use rand_xoshiro::rand_core::RngCore;
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-/// A uniform sample in [lo, hi) from the top 53 bits of the generator.
+/// A uniform sample in [lo, hi) from the top 53 bits of the generator
+/// ([`gaitd_rt::sample::unit_f64`]).
 pub fn uniform(rng: &mut Xoshiro256PlusPlus, lo: f64, hi: f64) -> f64 {
-    lo + (hi - lo) * ((rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64))
+    lo + (hi - lo) * gaitd_rt::sample::unit_f64(rng.next_u64())
 }
 
-/// Writes `bytes` to `path` through a `.partial` file and a rename, so a reader never sees a
-/// half-written file.
+/// Writes `bytes` to `path` atomically ([`gaitd_service::files::write_atomic`]: a temporary
+/// file beside it, synced and renamed), so a reader never sees a half-written file. The error
+/// names the path.
 pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<(), String> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path).map_err(|e| format!("{}: {e}", path.display()))
+    gaitd_service::files::write_atomic(path, bytes).map_err(|e| e.to_string())
 }
 pub use gait::{Gait, GaitClock};

@@ -401,15 +401,15 @@ pub fn write(dir: &Path, rows: &[Row], command: &str) -> Result<(), String> {
         if sel.is_empty() {
             continue;
         }
-        let tmp = dir.join(format!("{name}.partial.png"));
-        let drawn = if which == "grid" {
-            grid_figure(&tmp, &sel)
-        } else {
-            random_figure(&tmp, &sel)
-        };
-        drawn.map_err(|e| format!("{name}: {e}"))?;
-        let fin = dir.join(name);
-        std::fs::rename(&tmp, &fin).map_err(|e| format!("{}: {e}", fin.display()))?;
+        gaitd_service::files::write_atomic_via(&dir.join(name), |tmp| {
+            let drawn = if which == "grid" {
+                grid_figure(tmp, &sel)
+            } else {
+                random_figure(tmp, &sel)
+            };
+            drawn.map_err(|e| std::io::Error::other(e.to_string()))
+        })
+        .map_err(|e| e.to_string())?;
     }
     write_atomic(&dir.join("expert_eval.md"), markdown(rows, command).as_bytes())?;
     Ok(())

@@ -5,7 +5,8 @@ use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use gaitd_ipc::{monotonic_ns, Ipc, IpcError, Wake};
+use gaitd_ipc::{Ipc, IpcError, Listener, Subscriber, Wake};
+use gaitd_rt::monotonic_ns;
 use gaitd_schema::{LowCmd, Telemetry};
 
 use crate::record::{MetricId, Recorder, RecorderConfig};
@@ -86,7 +87,7 @@ pub fn record(opts: &LiveOptions, shutdown: &AtomicBool) -> Result<Recording, Li
     let telemetry = ipc.subscriber::<Telemetry>()?;
     let cmds = ipc.subscriber::<LowCmd>()?;
     let cmd_ready = ipc.listener(Wake::Cmd)?;
-    gaitd_ipc::tighten_timer_slack();
+    gaitd_rt::tighten_timer_slack();
 
     let start = monotonic_ns();
     // Room for the whole timeline up front (10 % over the nominal rate, plus one telemetry
@@ -103,21 +104,7 @@ pub fn record(opts: &LiveOptions, shutdown: &AtomicBool) -> Result<Recording, Li
     let mut failure = None;
 
     let ended = loop {
-        let step = (|| -> Result<(), IpcError> {
-            if cmd_ready.wait(POLL)? {
-                let mut latest = None;
-                while let Some(c) = cmds.try_recv()? {
-                    latest = Some(c);
-                }
-                if let Some(c) = latest {
-                    rec.on_cmd(&c, monotonic_ns());
-                }
-            }
-            while let Some(t) = telemetry.try_recv()? {
-                rec.on_telemetry(&t, monotonic_ns());
-            }
-            Ok(())
-        })();
+        let step = poll_once(&cmd_ready, &cmds, &telemetry, &mut rec);
         let now = monotonic_ns();
         if let Err(e) = step {
             if !rec.started() {
@@ -156,14 +143,7 @@ pub fn record(opts: &LiveOptions, shutdown: &AtomicBool) -> Result<Recording, Li
         }
         if opts.progress && now >= next_progress {
             next_progress += PROGRESS_EVERY_NS;
-            let c = rec.metric(MetricId::Compute);
-            eprintln!(
-                "gaitd-profile: {:.0} s, {} ticks, {} deadline misses, compute p99 {:.1} µs",
-                rec.span_s(),
-                rec.ticks(),
-                rec.missed_deadlines(),
-                c.quantile_us(0.99)
-            );
+            print_progress(&rec);
         }
     };
     Ok(Recording {
@@ -171,4 +151,38 @@ pub fn record(opts: &LiveOptions, shutdown: &AtomicBool) -> Result<Recording, Li
         ended,
         failure,
     })
+}
+
+/// One pass: waits up to `POLL` for a command's wake-up, records the newest command, then
+/// every telemetry sample queued.
+fn poll_once(
+    cmd_ready: &Listener,
+    cmds: &Subscriber<LowCmd>,
+    telemetry: &Subscriber<Telemetry>,
+    rec: &mut Recorder,
+) -> Result<(), IpcError> {
+    if cmd_ready.wait(POLL)? {
+        let mut latest = None;
+        while let Some(c) = cmds.try_recv()? {
+            latest = Some(c);
+        }
+        if let Some(c) = latest {
+            rec.on_cmd(&c, monotonic_ns());
+        }
+    }
+    while let Some(t) = telemetry.try_recv()? {
+        rec.on_telemetry(&t, monotonic_ns());
+    }
+    Ok(())
+}
+
+fn print_progress(rec: &Recorder) {
+    let c = rec.metric(MetricId::Compute);
+    eprintln!(
+        "gaitd-profile: {:.0} s, {} ticks, {} deadline misses, compute p99 {:.1} µs",
+        rec.span_s(),
+        rec.ticks(),
+        rec.missed_deadlines(),
+        c.quantile_us(0.99)
+    );
 }

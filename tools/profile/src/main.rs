@@ -147,37 +147,66 @@ fn write_outputs(dir: &Path, r: &Recorder, s: &Summary, cmp: Option<(&Comparison
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if let Err(e) = check(&cli) {
-        return fail(2, e);
-    }
+    // Everything that can be refused is refused before a long run, not after it.
+    let baseline = match refuse_early(&cli) {
+        Ok(b) => b,
+        Err(code) => return code,
+    };
     let rule = Rule {
         tolerance: cli.tolerance,
         slack_us: cli.slack_us,
         miss_rate_slack: cli.miss_rate_slack,
     };
-    // Everything that can be refused is refused before a long run, not after it.
+    let shutdown = match install_signal_handlers() {
+        Ok(s) => s,
+        Err(code) => return code,
+    };
+    let (recording, info) = match record_run(&cli, &shutdown) {
+        Ok(r) => r,
+        Err(code) => return code,
+    };
+    report(&cli, &recording, &info, baseline.as_ref(), &rule)
+}
+
+/// The command line, the baseline file and the output directory, checked before the run.
+/// Returns the baseline to compare against.
+fn refuse_early(cli: &Cli) -> Result<Option<Summary>, ExitCode> {
+    if let Err(e) = check(cli) {
+        return Err(fail(2, e));
+    }
     let baseline = match &cli.compare {
         Some(p) => match compare::load_baseline(p) {
             Ok(b) => Some(b),
-            Err(e) => return fail(2, e),
+            Err(e) => return Err(fail(2, e)),
         },
         None => None,
     };
     if let Some(dir) = &cli.out {
         if let Err(e) = prepare_dir(dir) {
-            return fail(2, format!("cannot write the output directory: {e}"));
+            return Err(fail(2, format!("cannot write the output directory: {e}")));
         }
     }
+    Ok(baseline)
+}
+
+/// SIGINT and SIGTERM end the recording; a second one while the report is being written
+/// ends the process at once.
+fn install_signal_handlers() -> Result<Arc<AtomicBool>, ExitCode> {
     let shutdown = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         // A second signal while the report is being written ends the process at once.
         let registered = signal_hook::flag::register_conditional_shutdown(sig, 130, Arc::clone(&shutdown))
             .and_then(|_| signal_hook::flag::register(sig, Arc::clone(&shutdown)));
         if let Err(e) = registered {
-            return fail(3, format!("cannot install the signal handler: {e}"));
+            return Err(fail(3, format!("cannot install the signal handler: {e}")));
         }
     }
+    Ok(shutdown)
+}
 
+/// Records the daemon's telemetry (with the stall probe beside it unless disabled). Returns
+/// the recording and what the report says about the run.
+fn record_run(cli: &Cli, shutdown: &AtomicBool) -> Result<(live::Recording, RunInfo), ExitCode> {
     let prefix = cli.prefix.clone().unwrap_or_else(gaitd_ipc::prefix_from_env);
     let opts = LiveOptions {
         prefix: prefix.clone(),
@@ -188,9 +217,9 @@ fn main() -> ExitCode {
         progress: !cli.quiet,
     };
     let mut probe = (!cli.no_stall_probe).then(gaitd_stallprobe::StallProbe::start);
-    let recording = match live::record(&opts, &shutdown) {
+    let recording = match live::record(&opts, shutdown) {
         Ok(r) => r,
-        Err(e) => return fail(3, e),
+        Err(e) => return Err(fail(3, e)),
     };
     let probe = probe.as_mut().map(|p| {
         p.stop();
@@ -215,12 +244,24 @@ fn main() -> ExitCode {
         nominal_rate_hz: cli.rate_hz,
         probe,
     };
+    Ok((recording, info))
+}
+
+/// Prints the summary (and the comparison), writes the output files, and returns the exit
+/// code.
+fn report(
+    cli: &Cli,
+    recording: &live::Recording,
+    info: &RunInfo,
+    baseline: Option<&Summary>,
+    rule: &Rule,
+) -> ExitCode {
     let r = &recording.recorder;
-    let summary = Summary::new(r, &info);
+    let summary = Summary::new(r, info);
     let mut stdout = std::io::stdout().lock();
     let _ = write!(stdout, "{}", summary.text());
 
-    let comparison = baseline.as_ref().map(|b| compare::compare(b, &summary, &rule));
+    let comparison = baseline.map(|b| compare::compare(b, &summary, rule));
     let baseline_name = cli
         .compare
         .as_ref()

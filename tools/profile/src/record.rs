@@ -383,6 +383,30 @@ impl Recorder {
             }
         }
         let missed_before = self.missed_deadlines();
+        self.update_session(t);
+        let first = *self.first_stamp_ns.get_or_insert(t.header.stamp_ns);
+        self.last_stamp_ns = self.last_stamp_ns.max(t.header.stamp_ns);
+        let t_ns = t.header.stamp_ns.saturating_sub(first);
+        if self.restarts as usize > self.restart_times_ns.len() {
+            self.restart_times_ns.push(t_ns);
+        }
+        let missed = self.missed_deadlines();
+        if missed > missed_before {
+            self.miss_times_ns.push(t_ns);
+            if let Some(span) = self.prev.as_ref().and_then(|p| MissSpan::between(p, t)) {
+                self.miss_spans.push(span);
+            }
+        }
+        self.prev = Some(*t);
+        if t.plan_budget != [0; 5] {
+            self.plan_budget = t.plan_budget;
+        }
+        self.record_tick(t, recv_ns, t_ns, missed);
+    }
+
+    /// The current session's counters from `t` (or a new session), and the step of the
+    /// daemon's schedule between consecutive samples.
+    fn update_session(&mut self, t: &Telemetry) {
         let session = match &mut self.session {
             Some(s) => {
                 s.last_tick = t.tick;
@@ -404,24 +428,11 @@ impl Recorder {
             }
         }
         session.prev = Some((t.header.seq, t.deadline_ns));
-        let first = *self.first_stamp_ns.get_or_insert(t.header.stamp_ns);
-        self.last_stamp_ns = self.last_stamp_ns.max(t.header.stamp_ns);
-        let t_ns = t.header.stamp_ns.saturating_sub(first);
-        if self.restarts as usize > self.restart_times_ns.len() {
-            self.restart_times_ns.push(t_ns);
-        }
-        let missed = self.missed_deadlines();
-        if missed > missed_before {
-            self.miss_times_ns.push(t_ns);
-            if let Some(span) = self.prev.as_ref().and_then(|p| MissSpan::between(p, t)) {
-                self.miss_spans.push(span);
-            }
-        }
-        self.prev = Some(*t);
-        if t.plan_budget != [0; 5] {
-            self.plan_budget = t.plan_budget;
-        }
+    }
 
+    /// The tick's latencies into the histograms, its plan fallback, and its timeline row
+    /// (`t_ns` from the first sample, `missed` so far).
+    fn record_tick(&mut self, t: &Telemetry, recv_ns: u64, t_ns: u64, missed: u64) {
         self.rec(
             MetricId::TelemetryDelivery,
             elapsed_ns(t.header.stamp_ns, recv_ns),

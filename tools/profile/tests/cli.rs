@@ -9,7 +9,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use gaitd_ipc::{monotonic_ns, new_session_id, sleep_until, Ipc, Wake};
+use gaitd_ipc::{new_session_id, Ipc, Wake};
+use gaitd_rt::{monotonic_ns, sleep_until};
 use gaitd_schema::{LowCmd, Message, Telemetry};
 
 const RATE_HZ: u64 = 500;

@@ -227,10 +227,10 @@ pub fn validate(cli: &Cli) -> Result<()> {
     if !(cli.rate_hz.is_finite() && (10.0..=2000.0).contains(&cli.rate_hz)) {
         bail!("--rate-hz must be in 10..=2000, got {}", cli.rate_hz);
     }
-    if !(cli.weights_kp.is_finite() && cli.weights_kp > 0.0 && cli.weights_kp <= gaitd_schema::go1::KP_MAX) {
+    if !(cli.weights_kp.is_finite() && cli.weights_kp > 0.0 && cli.weights_kp <= gaitd_go1::KP_MAX) {
         bail!(
             "--weights-kp must be in (0, {}], got {}",
-            gaitd_schema::go1::KP_MAX,
+            gaitd_go1::KP_MAX,
             cli.weights_kp
         );
     }

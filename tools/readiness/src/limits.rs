@@ -2,7 +2,7 @@
 //! drivers would do with it must stay inside the Go1's limits. Servo joints:
 //! τ = kp·(q_des − q) + kd·(dq_des − dq) + τ_ff; damping joints: τ = −kd·dq.
 
-use gaitd_schema::go1::{JOINT_MAX, JOINT_MIN, KD_MAX, KP_MAX, SPEED_LIMIT, TORQUE_LIMIT};
+use gaitd_go1::{JOINT_MAX, JOINT_MIN, KD_MAX, KP_MAX, SPEED_LIMIT, TORQUE_LIMIT};
 use gaitd_schema::{motor_mode, LowCmd, LowState, NUM_JOINTS};
 
 /// Slack for f32 rounding: the daemon clamps in f32, the suite recomputes in f64.

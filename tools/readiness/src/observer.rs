@@ -309,7 +309,7 @@ impl Shared {
                     .join(" ")
             );
         }
-        crate::report::write_atomic(&dir.join("telemetry.csv"), t.as_bytes())?;
+        gaitd_service::files::write_atomic(&dir.join("telemetry.csv"), t.as_bytes())?;
         let mut c = String::from("session,seq,stamp_ns,state_seq,all_damping,valid,phase\n");
         for x in &self.cmds {
             let _ = writeln!(
@@ -318,7 +318,7 @@ impl Shared {
                 x.session, x.seq, x.stamp_ns, x.state_seq, x.all_damping as u8, x.valid as u8, x.phase
             );
         }
-        crate::report::write_atomic(&dir.join("commands.csv"), c.as_bytes())
+        gaitd_service::files::write_atomic(&dir.join("commands.csv"), c.as_bytes())
     }
 }
 
@@ -412,22 +412,22 @@ fn observe(
     let cmd_sub = ipc.subscriber::<LowCmd>()?;
     let state_sub = ipc.subscriber::<LowState>()?;
     let _ = ready.send(Ok(()));
-    gaitd_ipc::tighten_timer_slack();
+    gaitd_rt::tighten_timer_slack();
     let mut pending: VecDeque<(LowCmd, Phase)> = VecDeque::new();
     let mut states: Vec<LowState> = Vec::with_capacity(64);
     let mut cmds: Vec<LowCmd> = Vec::with_capacity(64);
     let mut tele: Vec<Telemetry> = Vec::with_capacity(4096);
-    let mut next = gaitd_ipc::monotonic_ns();
+    let mut next = gaitd_rt::monotonic_ns();
     while !stop.load(Ordering::Relaxed) {
         // Polled on an absolute 400 µs grid rather than woken by events: states come at
         // least 0.76 ms apart and commands 3 ms apart into 1-deep queues, so each is read
         // before the next overwrites it, whether or not the simulator is there to notify.
         next += POLL_NS;
-        let now = gaitd_ipc::monotonic_ns();
+        let now = gaitd_rt::monotonic_ns();
         if next < now {
             next = now + POLL_NS;
         }
-        gaitd_ipc::sleep_until(next);
+        gaitd_rt::sleep_until(next);
         // States first: a command received in this pass may answer one of them.
         while let Some(s) = state_sub.try_recv()? {
             states.push(s);
@@ -438,54 +438,11 @@ fn observe(
         while let Some(t) = telemetry_sub.try_recv()? {
             tele.push(t);
         }
-        let now = gaitd_ipc::monotonic_ns();
+        let now = gaitd_rt::monotonic_ns();
         let mut sh = lock(shared);
         sh.iterations += 1;
-        for s in states.drain(..) {
-            sh.states.insert(&s);
-        }
-        for t in tele.drain(..) {
-            if t.validate().is_err() {
-                sh.telemetry_invalid += 1;
-            }
-            sh.telemetry.push(t);
-        }
-        let phase = sh.phase;
-        for c in cmds.drain(..) {
-            let valid = c.validate().is_ok();
-            sh.cmds.push(CmdRec {
-                session: c.header.session,
-                seq: c.header.seq,
-                stamp_ns: c.header.stamp_ns,
-                state_seq: c.state_seq,
-                all_damping: all_damping(&c),
-                valid,
-                phase,
-            });
-            pending.push_back((c, phase));
-        }
-        // Judge each command once its state is here, or after PENDING_NS without it.
-        let mut keep = VecDeque::with_capacity(pending.len());
-        while let Some((c, phase)) = pending.pop_front() {
-            let state = if c.state_seq == 0 {
-                None
-            } else {
-                sh.states.get(c.state_seq).copied()
-            };
-            let waited = now.saturating_sub(c.header.stamp_ns) > PENDING_NS;
-            if state.is_some() || c.state_seq == 0 || waited || stop.load(Ordering::Relaxed) {
-                // A command cannot answer a state published after it.
-                let state = state.filter(|s| s.header.stamp_ns <= c.header.stamp_ns);
-                let unseen = state.is_none() && sh.states.skipped(c.state_seq);
-                sh.limits.add(&c, state.as_ref(), unseen);
-                if phase == Phase::Walk {
-                    sh.limits_walk.add(&c, state.as_ref(), unseen);
-                }
-            } else {
-                keep.push_back((c, phase));
-            }
-        }
-        pending = keep;
+        record(&mut sh, &mut states, &mut tele, &mut cmds, &mut pending);
+        pending = judge_pending(&mut sh, pending, now, stop.load(Ordering::Relaxed));
     }
     // Whatever is still pending is judged without its state.
     let mut sh = lock(shared);
@@ -497,6 +454,71 @@ fn observe(
         }
     }
     Ok(())
+}
+
+/// Moves what one poll received into the shared records; each command also waits in
+/// `pending` to be judged against its state.
+fn record(
+    sh: &mut Shared,
+    states: &mut Vec<LowState>,
+    tele: &mut Vec<Telemetry>,
+    cmds: &mut Vec<LowCmd>,
+    pending: &mut VecDeque<(LowCmd, Phase)>,
+) {
+    for s in states.drain(..) {
+        sh.states.insert(&s);
+    }
+    for t in tele.drain(..) {
+        if t.validate().is_err() {
+            sh.telemetry_invalid += 1;
+        }
+        sh.telemetry.push(t);
+    }
+    let phase = sh.phase;
+    for c in cmds.drain(..) {
+        let valid = c.validate().is_ok();
+        sh.cmds.push(CmdRec {
+            session: c.header.session,
+            seq: c.header.seq,
+            stamp_ns: c.header.stamp_ns,
+            state_seq: c.state_seq,
+            all_damping: all_damping(&c),
+            valid,
+            phase,
+        });
+        pending.push_back((c, phase));
+    }
+}
+
+/// Judges each pending command once its state is here, or after PENDING_NS without it (or
+/// when `stopping`). Returns those still waiting.
+fn judge_pending(
+    sh: &mut Shared,
+    mut pending: VecDeque<(LowCmd, Phase)>,
+    now: u64,
+    stopping: bool,
+) -> VecDeque<(LowCmd, Phase)> {
+    let mut keep = VecDeque::with_capacity(pending.len());
+    while let Some((c, phase)) = pending.pop_front() {
+        let state = if c.state_seq == 0 {
+            None
+        } else {
+            sh.states.get(c.state_seq).copied()
+        };
+        let waited = now.saturating_sub(c.header.stamp_ns) > PENDING_NS;
+        if state.is_some() || c.state_seq == 0 || waited || stopping {
+            // A command cannot answer a state published after it.
+            let state = state.filter(|s| s.header.stamp_ns <= c.header.stamp_ns);
+            let unseen = state.is_none() && sh.states.skipped(c.state_seq);
+            sh.limits.add(&c, state.as_ref(), unseen);
+            if phase == Phase::Walk {
+                sh.limits_walk.add(&c, state.as_ref(), unseen);
+            }
+        } else {
+            keep.push_back((c, phase));
+        }
+    }
+    keep
 }
 
 #[cfg(test)]

@@ -120,7 +120,7 @@ impl Managed {
                 Ok(())
             });
         }
-        let spawned_ns = gaitd_ipc::monotonic_ns();
+        let spawned_ns = gaitd_rt::monotonic_ns();
         let spawned = Instant::now();
         let child = cmd
             .spawn()

@@ -4,6 +4,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
+use gaitd_service::files::write_atomic;
 use serde::Serialize;
 
 use crate::cli::Check;
@@ -272,33 +273,13 @@ impl Report {
         s
     }
 
-    /// Writes `readiness.md` and `readiness.json` into `dir`, each through a temporary file
-    /// renamed into place.
+    /// Writes `readiness.md` and `readiness.json` into `dir`, each replaced atomically
+    /// ([`gaitd_service::files::write_atomic`]).
     pub fn write(&self, dir: &Path) -> std::io::Result<()> {
         std::fs::create_dir_all(dir)?;
         write_atomic(&dir.join("readiness.json"), self.to_json().as_bytes())?;
         write_atomic(&dir.join("readiness.md"), self.to_markdown().as_bytes())
     }
-}
-
-/// Writes `bytes` to `path` so that `path` holds either the old or the whole new content.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    use std::io::Write;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
 }
 
 /// A table cell: no line breaks, no column separators.

@@ -73,7 +73,7 @@ impl Settings {
             format!(
                 "gaitd-readiness-{}-{:x}",
                 std::process::id(),
-                gaitd_ipc::monotonic_ns() & 0xffff_ffff
+                gaitd_rt::monotonic_ns() & 0xffff_ffff
             )
         });
         Ok(Settings {
@@ -417,7 +417,7 @@ impl Suite {
             self.start_daemon()?;
         }
         self.operator(operator_mode::STAND, 0.0)?;
-        let now = gaitd_ipc::monotonic_ns();
+        let now = gaitd_rt::monotonic_ns();
         if self
             .last_telemetry()
             .is_some_and(|t| t.controller_state == cs::STANDING)
@@ -501,7 +501,7 @@ fn setup(cfg: Settings, interrupted: Arc<AtomicBool>) -> Result<Suite> {
     suite.operator(operator_mode::STAND, 0.0)?;
     let sim_took = suite.start_sim()?;
     let daemon_took = suite.start_daemon()?;
-    let after = gaitd_ipc::monotonic_ns();
+    let after = gaitd_rt::monotonic_ns();
     if suite.wait_standing(0, Duration::from_secs(30))?.is_none() {
         bail!("the daemon did not reach STANDING within 30 s of its start");
     }
@@ -509,7 +509,7 @@ fn setup(cfg: Settings, interrupted: Arc<AtomicBool>) -> Result<Suite> {
         "start-up: simulator first state after {:.2} s, daemon first tick after {:.2} s, STANDING {:.2} s later",
         sim_took.as_secs_f64(),
         daemon_took.as_secs_f64(),
-        (gaitd_ipc::monotonic_ns() - after) as f64 * 1e-9
+        (gaitd_rt::monotonic_ns() - after) as f64 * 1e-9
     ));
     Ok(suite)
 }
@@ -588,10 +588,54 @@ fn run_checks(s: &mut Suite) -> Result<()> {
 /// The whole run; returns the report (also written to `--out`).
 pub fn run(cli: &Cli, command_line: Vec<String>) -> Report {
     let started = Instant::now();
+    let mut report = empty_report(command_line);
+    let interrupted = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        let _ = signal_hook::flag::register(sig, Arc::clone(&interrupted));
+    }
+    let cfg = match Settings::from_cli(cli) {
+        Ok(c) => c,
+        Err(e) => {
+            report.aborted = Some(format!("{e:#}"));
+            report.finish();
+            return report;
+        }
+    };
+    let selected = cfg.selected;
+    report.settings = settings_rows(&cfg);
+    let mut results: Vec<Option<CheckResult>> = vec![None; 10];
+    match setup(cfg, Arc::clone(&interrupted)) {
+        Err(e) => {
+            let msg = if e.is::<Interrupted>() {
+                "interrupted during set-up".to_string()
+            } else {
+                format!("set-up failed: {e:#}")
+            };
+            report.aborted = Some(msg);
+        }
+        Ok(s) => results = run_and_tear_down(s, &mut report),
+    }
+    for c in Check::ALL {
+        let r = results[c.index()].take().unwrap_or_else(|| {
+            if selected[c.index()] {
+                CheckResult::with_verdict(c, Verdict::NotRun, "the run stopped before this check")
+            } else {
+                CheckResult::with_verdict(c, Verdict::Skipped, "not selected")
+            }
+        });
+        report.checks.push(r);
+    }
+    report.duration_s = started.elapsed().as_secs_f64();
+    report.finish();
+    report
+}
+
+/// The report before anything ran: exit code 2 until the checks decide otherwise.
+fn empty_report(command_line: Vec<String>) -> Report {
     let started_unix_s = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
-    let mut report = Report {
+    Report {
         format: FORMAT,
         format_version: FORMAT_VERSION,
         passed: false,
@@ -606,21 +650,12 @@ pub fn run(cli: &Cli, command_line: Vec<String>) -> Report {
         started_unix_s,
         duration_s: 0.0,
         checks: Vec::new(),
-    };
-    let interrupted = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        let _ = signal_hook::flag::register(sig, Arc::clone(&interrupted));
     }
-    let cfg = match Settings::from_cli(cli) {
-        Ok(c) => c,
-        Err(e) => {
-            report.aborted = Some(format!("{e:#}"));
-            report.finish();
-            return report;
-        }
-    };
-    let selected = cfg.selected;
-    report.settings = vec![
+}
+
+/// The report's settings rows known before set-up.
+fn settings_rows(cfg: &Settings) -> Vec<(String, String)> {
+    vec![
         ("mode".into(), cfg.mode.clone()),
         ("prefix".into(), cfg.prefix.clone()),
         ("sustained window".into(), format!("{} s", cfg.sustain_secs)),
@@ -645,66 +680,46 @@ pub fn run(cli: &Cli, command_line: Vec<String>) -> Report {
             }
             .into(),
         ),
-    ];
-    let mut results: Vec<Option<CheckResult>> = vec![None; 10];
-    match setup(cfg, Arc::clone(&interrupted)) {
-        Err(e) => {
-            let msg = if e.is::<Interrupted>() {
-                "interrupted during set-up".to_string()
-            } else {
-                format!("set-up failed: {e:#}")
-            };
-            report.aborted = Some(msg);
-        }
-        Ok(mut s) => {
-            let (d, m) = s.command_lines();
-            report.settings.push(("daemon command".into(), d));
-            report.settings.push(("simulator command".into(), m));
-            if let Some(f) = &s.flood {
-                report
-                    .settings
-                    .push(("flood thread nice".into(), f.nice.to_string()));
-            }
-            if let Err(e) = run_checks(&mut s) {
-                report.aborted = Some(if e.is::<Interrupted>() {
-                    "interrupted".into()
-                } else {
-                    format!("{e:#}")
-                });
-            }
-            // Teardown: the daemon first (it damps), then the simulator, then the observer,
-            // which judges the commands still pending.
-            let exit = s.stop_daemon();
-            s.stop_sim();
-            s.obs.stop();
-            s.probe.stop();
-            report.settings.push((
-                "machine stall probe".into(),
-                crate::checks::probe_summary(&s, 0, u64::MAX),
-            ));
-            if let Err(e) = s.obs.with(|sh| sh.write_csv(&s.cfg.logs_dir)) {
-                s.notes.push(format!("recordings not written: {e}"));
-            }
-            if report.aborted.is_none() {
-                crate::checks::finish(&mut s, exit.as_ref());
-            }
-            report
-                .settings
-                .extend(s.notes.iter().map(|n| ("note".to_string(), n.clone())));
-            results = std::mem::take(&mut s.results);
-        }
+    ]
+}
+
+/// With the suite set up: the checks, then the teardown (the daemon first: it damps; then
+/// the simulator; then the observer, which judges the commands still pending), the
+/// recordings and the verdicts decided after teardown. Returns the results by check index.
+fn run_and_tear_down(mut s: Suite, report: &mut Report) -> Vec<Option<CheckResult>> {
+    let (d, m) = s.command_lines();
+    report.settings.push(("daemon command".into(), d));
+    report.settings.push(("simulator command".into(), m));
+    if let Some(f) = &s.flood {
+        report
+            .settings
+            .push(("flood thread nice".into(), f.nice.to_string()));
     }
-    for c in Check::ALL {
-        let r = results[c.index()].take().unwrap_or_else(|| {
-            if selected[c.index()] {
-                CheckResult::with_verdict(c, Verdict::NotRun, "the run stopped before this check")
-            } else {
-                CheckResult::with_verdict(c, Verdict::Skipped, "not selected")
-            }
+    if let Err(e) = run_checks(&mut s) {
+        report.aborted = Some(if e.is::<Interrupted>() {
+            "interrupted".into()
+        } else {
+            format!("{e:#}")
         });
-        report.checks.push(r);
     }
-    report.duration_s = started.elapsed().as_secs_f64();
-    report.finish();
+    // Teardown: the daemon first (it damps), then the simulator, then the observer,
+    // which judges the commands still pending.
+    let exit = s.stop_daemon();
+    s.stop_sim();
+    s.obs.stop();
+    s.probe.stop();
+    report.settings.push((
+        "machine stall probe".into(),
+        crate::checks::probe_summary(&s, 0, u64::MAX),
+    ));
+    if let Err(e) = s.obs.with(|sh| sh.write_csv(&s.cfg.logs_dir)) {
+        s.notes.push(format!("recordings not written: {e}"));
+    }
+    if report.aborted.is_none() {
+        crate::checks::finish(&mut s, exit.as_ref());
+    }
     report
+        .settings
+        .extend(s.notes.iter().map(|n| ("note".to_string(), n.clone())));
+    std::mem::take(&mut s.results)
 }

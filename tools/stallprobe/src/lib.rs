@@ -90,7 +90,7 @@ impl StallProbe {
             stalls,
             realtime,
             cpus,
-            started_ns: gaitd_ipc::monotonic_ns(),
+            started_ns: gaitd_rt::monotonic_ns(),
         }
     }
 
@@ -130,11 +130,11 @@ fn probe(
         libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) == 0
     };
     let _ = ready.send(realtime);
-    gaitd_ipc::tighten_timer_slack();
-    let mut next = gaitd_ipc::monotonic_ns() + period_ns;
+    gaitd_rt::tighten_timer_slack();
+    let mut next = gaitd_rt::monotonic_ns() + period_ns;
     while !stop.load(Ordering::Relaxed) {
-        gaitd_ipc::sleep_until(next);
-        let now = gaitd_ipc::monotonic_ns();
+        gaitd_rt::sleep_until(next);
+        let now = gaitd_rt::monotonic_ns();
         if now >= next + THRESHOLD_NS {
             if let Ok(mut s) = stalls.lock() {
                 s.push(Stall {

@@ -1,13 +1,30 @@
 //! The simulator side of the wire: steps the Go1 environment and exchanges messages, either in
 //! lockstep (one tick per command) or paced to the wall clock like the real robot.
+//!
+//! # One controller at a time
+//!
+//! The first valid LowCmd makes its session the controller's. While that controller is live,
+//! a LowCmd of any other session (a second controller on the prefix) is rejected and counted
+//! as `foreign_session` ([`SeqTracker::set_current_live`]); once it is not, the next valid
+//! LowCmd of a new session takes over, so a restarted daemon is followed. Live means:
+//!
+//! - real time: a command of the controller was accepted within `--cmd-timeout-ms` (sim
+//!   time), i.e. the simulator still holds its command and has not damped for lack of one;
+//! - lockstep: the controller answered the previous state and the state awaiting an answer
+//!   went out less than [`LOCKSTEP_RESEND_NS`] ago; from the first re-send on (the call for a
+//!   controller that (re)connected) any session may answer.
+//!
+//! A single controller never changes session, so none of this touches its run (lockstep
+//! episode logs stay byte-identical).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::anyhow;
-use gaitd_ipc::{monotonic_ns, sleep_until, Ipc, Listener, Notifier, Publisher, Subscriber, Wake};
-use gaitd_schema::validate::accept;
+use gaitd_ipc::{Ipc, Listener, Notifier, Publisher, Subscriber, Wake};
+use gaitd_rt::{monotonic_ns, sleep_until};
+use gaitd_schema::validate::{accept, SeqEvent};
 use gaitd_schema::{LowCmd, LowState, Message, OperatorCmd, SeqTracker, SimTruth};
 use gaitd_service::Heartbeat;
 use gaitd_sim::env::Go1Env;
@@ -20,6 +37,9 @@ use crate::{fail, Cli, Failure};
 
 /// How many published states are remembered to judge command lateness.
 const STATE_TIMES: usize = 64;
+/// Lockstep: a state without an answer for this long is published again (for a controller
+/// that connected late), and from then on a new controller session may answer it.
+pub const LOCKSTEP_RESEND_NS: u64 = 200_000_000;
 
 struct Ports {
     state_pub: Publisher<LowState>,
@@ -158,15 +178,26 @@ impl Bridge {
         Ok(())
     }
 
-    /// Takes every queued command; returns the newest valid one's state_seq.
-    fn receive_commands(&mut self) -> Option<u64> {
+    /// Takes every queued command; returns the newest valid one's state_seq. `controller_live`:
+    /// the current controller was heard recently (see the module docs), so a command of another
+    /// session is rejected.
+    fn receive_commands(&mut self, controller_live: bool) -> Option<u64> {
+        self.cmd_seq.set_current_live(controller_live);
         let mut newest = None;
         while let Ok(Some(msg)) = self.ports.cmd_sub.try_recv() {
             match accept(&msg, &mut self.cmd_seq) {
-                Ok(_) => {
+                Ok(event) => {
+                    if event == SeqEvent::NewSession {
+                        tracing::info!(
+                            "controller session {:#018x} took over (the previous one went quiet)",
+                            msg.header.session
+                        );
+                    }
                     self.summary.commands += 1;
                     self.cmd = msg;
                     newest = Some(msg.state_seq);
+                    // Just heard: the rest of this batch may not take over.
+                    self.cmd_seq.set_current_live(true);
                 }
                 Err(r) => self.summary.rejects[r.reason() as usize] += 1,
             }
@@ -192,7 +223,9 @@ impl Bridge {
                     .wait(Duration::from_millis(20))
                     .map_err(|e| fail(1)(e.into()))?;
                 self.heartbeat.beat();
-                if self.receive_commands().is_some_and(|s| s >= first_seq) {
+                // The controller that answered the previous state is live until the re-send.
+                let live = monotonic_ns() - wait_start < LOCKSTEP_RESEND_NS;
+                if self.receive_commands(live).is_some_and(|s| s >= first_seq) {
                     break;
                 }
                 let now = monotonic_ns();
@@ -203,7 +236,7 @@ impl Bridge {
                     )));
                 }
                 // A controller that connected late gets the state again (same physics, new seq).
-                if now - last_publish > 200_000_000 {
+                if now - last_publish > LOCKSTEP_RESEND_NS {
                     self.publish_state()?;
                     last_publish = now;
                 }
@@ -218,7 +251,7 @@ impl Bridge {
     }
 
     pub fn run_realtime(&mut self, shutdown: &AtomicBool) -> Result<(), Failure> {
-        gaitd_ipc::tighten_timer_slack();
+        gaitd_rt::tighten_timer_slack();
         let dt = self.env.physics_dt();
         let dt_ns = (dt * 1e9) as u64;
         let substeps = self.env.substeps() as u64;
@@ -237,7 +270,9 @@ impl Bridge {
             } else if now > due + 10 * dt_ns {
                 self.summary.overruns += 1;
             }
-            if let Some(seq) = self.receive_commands() {
+            // Live while its last command is held, the same test as the damping timeout below.
+            let live = last_cmd_t.is_some_and(|t| self.env.time() - t <= self.cmd_timeout_s);
+            if let Some(seq) = self.receive_commands(live) {
                 let (s, t) = self.state_times[(seq as usize) % STATE_TIMES];
                 if s == seq && monotonic_ns().saturating_sub(t) > self.late_ns {
                     self.summary.late_commands += 1;

@@ -43,7 +43,8 @@ pub struct Cli {
     /// Real time only: LowState publish rate, Hz.
     #[arg(long, default_value_t = 1000.0)]
     state_rate_hz: f64,
-    /// Real time only: hold the last command this long, then damp, ms.
+    /// Real time only: hold the last command this long, then damp, ms. Until then the
+    /// controller counts as live: commands of another session are rejected (foreign_session).
     #[arg(long, default_value_t = 100.0)]
     cmd_timeout_ms: f64,
     /// Real time only: a command answering a state older than this is counted late, ms.

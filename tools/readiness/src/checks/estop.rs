@@ -31,46 +31,80 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
     let estop = s.operator(operator_mode::ESTOP, 0.0)?;
     let e_ns = estop.header.stamp_ns;
     s.sleep(Duration::from_millis(300))?;
-    let w = s.telemetry_between(e_ns.saturating_sub(50_000_000), gaitd_ipc::monotonic_ns());
-    let mut latency_ms = None;
-    match first_in_state(&w, cs::ESTOP, e_ns) {
-        None => fails.push("no tick in ESTOP within 300 ms".into()),
-        Some(t) => {
-            let cmd_ns = sent_ns(t);
-            let latency = cmd_ns.saturating_sub(e_ns);
-            latency_ms = Some(ms(latency));
-            let before = w.iter().rev().find(|x| x.header.stamp_ns < e_ns);
-            let ticks = before.map(|b| t.tick.saturating_sub(b.tick));
-            r.measure("ESTOP stamp → first all-DAMPING command stamp", ms(latency), "ms");
-            r.measure("bound", ms(bound_ns), "ms");
-            if let Some(k) = ticks {
-                r.measure("ticks after the last tick before the ESTOP", k as f64, "ticks");
-            }
-            if latency > bound_ns {
-                fails.push(format!("latency {:.3} ms > {:.3} ms", ms(latency), ms(bound_ns)));
-            }
-            if let Some(b) = before {
-                if damping_before(b.controller_state) {
-                    fails.push(format!(
-                        "already {} before the ESTOP",
-                        state_name(b.controller_state)
-                    ));
-                }
-            }
-            match s.obs.with(|sh| sh.cmd_at(session, cmd_ns).map(|c| c.all_damping)) {
-                Some(true) => {}
-                Some(false) => fails.push(format!("the command of tick {} was not all-DAMPING", t.tick)),
-                None => r.note(format!(
-                    "the command of tick {} was not received by the observer (telemetry says ESTOP)",
-                    t.tick
-                )),
-            }
+    let latency_ms = judge_latency(s, session, e_ns, bound_ns, &mut r, &mut fails);
+    let n = judge_latch(s, session, &mut r, &mut fails)?;
+    r.measured = format!(
+        "{} ms to all-DAMPING; latched for {} ms of STAND ({} ticks out)",
+        latency_ms.map_or("?".into(), |l| format!("{l:.3}")),
+        LATCH_HOLD.as_millis(),
+        n
+    );
+    r.threshold = format!(
+        "≤ {MAX_PERIODS} periods ({:.3} ms); 0 ticks out of ESTOP",
+        ms(bound_ns)
+    );
+    r.decide(
+        &fails,
+        "ESTOP damped every joint within the bound and stayed latched",
+    );
+    Ok(r)
+}
+
+/// From the ESTOP's stamp `e_ns` to the first all-DAMPING command, within `bound_ns`, and
+/// not damping already before it. Returns the latency in ms.
+fn judge_latency(
+    s: &Suite,
+    session: u64,
+    e_ns: u64,
+    bound_ns: u64,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> Option<f64> {
+    let w = s.telemetry_between(e_ns.saturating_sub(50_000_000), gaitd_rt::monotonic_ns());
+    let t = match first_in_state(&w, cs::ESTOP, e_ns) {
+        None => {
+            fails.push("no tick in ESTOP within 300 ms".into());
+            return None;
+        }
+        Some(t) => t,
+    };
+    let cmd_ns = sent_ns(t);
+    let latency = cmd_ns.saturating_sub(e_ns);
+    let before = w.iter().rev().find(|x| x.header.stamp_ns < e_ns);
+    let ticks = before.map(|b| t.tick.saturating_sub(b.tick));
+    r.measure("ESTOP stamp → first all-DAMPING command stamp", ms(latency), "ms");
+    r.measure("bound", ms(bound_ns), "ms");
+    if let Some(k) = ticks {
+        r.measure("ticks after the last tick before the ESTOP", k as f64, "ticks");
+    }
+    if latency > bound_ns {
+        fails.push(format!("latency {:.3} ms > {:.3} ms", ms(latency), ms(bound_ns)));
+    }
+    if let Some(b) = before {
+        if damping_before(b.controller_state) {
+            fails.push(format!(
+                "already {} before the ESTOP",
+                state_name(b.controller_state)
+            ));
         }
     }
-    // The latch: STAND is ignored until the daemon restarts.
+    match s.obs.with(|sh| sh.cmd_at(session, cmd_ns).map(|c| c.all_damping)) {
+        Some(true) => {}
+        Some(false) => fails.push(format!("the command of tick {} was not all-DAMPING", t.tick)),
+        None => r.note(format!(
+            "the command of tick {} was not received by the observer (telemetry says ESTOP)",
+            t.tick
+        )),
+    }
+    Some(ms(latency))
+}
+
+/// The latch: STAND is ignored until the daemon restarts. Returns the ticks out of ESTOP
+/// over [`LATCH_HOLD`] after STAND.
+fn judge_latch(s: &mut Suite, session: u64, r: &mut CheckResult, fails: &mut Vec<String>) -> Result<usize> {
     let stand = s.operator(operator_mode::STAND, 0.0)?;
     s.sleep(LATCH_HOLD)?;
-    let now = gaitd_ipc::monotonic_ns();
+    let now = gaitd_rt::monotonic_ns();
     let w = s.telemetry_between(stand.header.stamp_ns, now);
     let (n, first) = not_in_state(&w, cs::ESTOP);
     let undamped = s.obs.with(|sh| {
@@ -89,21 +123,7 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
             first.map_or("?", |t| state_name(t.controller_state))
         ));
     }
-    r.measured = format!(
-        "{} ms to all-DAMPING; latched for {} ms of STAND ({} ticks out)",
-        latency_ms.map_or("?".into(), |l| format!("{l:.3}")),
-        LATCH_HOLD.as_millis(),
-        n
-    );
-    r.threshold = format!(
-        "≤ {MAX_PERIODS} periods ({:.3} ms); 0 ticks out of ESTOP",
-        ms(bound_ns)
-    );
-    r.decide(
-        &fails,
-        "ESTOP damped every joint within the bound and stayed latched",
-    );
-    Ok(r)
+    Ok(n)
 }
 
 fn damping_before(code: u32) -> bool {

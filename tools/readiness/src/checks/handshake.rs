@@ -106,6 +106,22 @@ fn foreign_service(
         .map_err(dbg_err("creating the foreign-schema service"))
 }
 
+/// The headers received so far, and how many failed validation.
+struct Headers {
+    tele: usize,
+    tele_bad: u64,
+    cmds: usize,
+    cmds_bad: usize,
+    states: u64,
+    states_bad: u64,
+}
+
+impl Headers {
+    fn bad(&self) -> u64 {
+        self.tele_bad + self.cmds_bad as u64 + self.states_bad
+    }
+}
+
 pub fn run(s: &mut Suite) -> Result<CheckResult> {
     let mut r = CheckResult::new(Check::SchemaHandshake);
     if let Err(e) = s.ensure_ready() {
@@ -115,14 +131,51 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
     let version = SCHEMA_VERSION.to_string();
     let layout = format!("{SCHEMA_LAYOUT_HASH:016x}");
 
-    // Services, attributes, attached processes.
+    let matching = check_services(s, &version, &layout, &mut r, &mut fails)?;
+    let h = check_headers(s, &mut fails);
+    let status = foreign_schema_daemon(s, &mut r, &mut fails)?;
+    let code = status.and_then(|s| s.code());
+
+    r.measure("services matching and attached", matching as f64, "of 7");
+    r.measure("telemetry headers checked", h.tele as f64, "");
+    r.measure("command headers checked", h.cmds as f64, "");
+    r.measure("state headers checked", h.states as f64, "");
+    r.measure("headers failing validation", h.bad() as f64, "");
+    r.measure(
+        "foreign-schema daemon exit code",
+        code.map_or(-1.0, |c| c as f64),
+        "",
+    );
+    r.measured = format!(
+        "{matching}/7 services v{version} {layout}; {} bad headers of {}; foreign schema → {}",
+        h.bad(),
+        h.tele + h.cmds + h.states as usize,
+        describe(status)
+    );
+    r.threshold = "7/7 services; 0 bad headers; foreign schema → exit 3".into();
+    r.decide(
+        &fails,
+        "services carry this build's schema and both peers attached; a foreign schema is refused at start-up",
+    );
+    Ok(r)
+}
+
+/// Services, attributes, attached processes. Returns how many services match and have their
+/// peers attached.
+fn check_services(
+    s: &Suite,
+    version: &str,
+    layout: &str,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> Result<usize> {
     let services = list_services(&s.cfg.prefix)?;
     let mut matching = 0;
     for (leaf, needs) in SERVICES {
         match services.get(leaf) {
             None => fails.push(format!("service {leaf} does not exist")),
             Some(f) => {
-                if f.version.as_deref() != Some(&version) || f.layout.as_deref() != Some(&layout) {
+                if f.version.as_deref() != Some(version) || f.layout.as_deref() != Some(layout) {
                     fails.push(format!(
                         "service {leaf} has schema version {:?}, layout {:?}",
                         f.version, f.layout
@@ -152,30 +205,41 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
             .collect::<Vec<_>>()
             .join("; ")
     ));
+    Ok(matching)
+}
 
-    // Headers received so far (nothing hostile has been sent yet).
-    let (tele, tele_bad, cmds, cmds_bad, states, states_bad) = s.obs.with(|sh| {
-        (
-            sh.telemetry.len(),
-            sh.telemetry_invalid,
-            sh.cmds.len(),
-            sh.cmds.iter().filter(|c| !c.valid).count(),
-            sh.states.sessions.iter().map(|x| x.count).sum::<u64>(),
-            sh.states.invalid,
-        )
+/// Headers received so far (nothing hostile has been sent yet): enough of them, none bad.
+fn check_headers(s: &Suite, fails: &mut Vec<String>) -> Headers {
+    let h = s.obs.with(|sh| Headers {
+        tele: sh.telemetry.len(),
+        tele_bad: sh.telemetry_invalid,
+        cmds: sh.cmds.len(),
+        cmds_bad: sh.cmds.iter().filter(|c| !c.valid).count(),
+        states: sh.states.sessions.iter().map(|x| x.count).sum::<u64>(),
+        states_bad: sh.states.invalid,
     });
-    if tele == 0 || cmds == 0 || states == 0 {
+    if h.tele == 0 || h.cmds == 0 || h.states == 0 {
         fails.push(format!(
-            "too little traffic to judge headers ({tele} telemetry, {cmds} commands, {states} states)"
+            "too little traffic to judge headers ({} telemetry, {} commands, {} states)",
+            h.tele, h.cmds, h.states
         ));
     }
-    if tele_bad + cmds_bad as u64 + states_bad > 0 {
+    if h.bad() > 0 {
         fails.push(format!(
-            "messages failing validation: {tele_bad} telemetry, {cmds_bad} commands, {states_bad} states"
+            "messages failing validation: {} telemetry, {} commands, {} states",
+            h.tele_bad, h.cmds_bad, h.states_bad
         ));
     }
+    h
+}
 
-    // A daemon against a service of another schema.
+/// A daemon against a service of another schema: it must exit 3 saying so. Returns its exit
+/// status.
+fn foreign_schema_daemon(
+    s: &Suite,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> Result<Option<std::process::ExitStatus>> {
     let foreign_prefix = format!("{}-foreign-schema", s.cfg.prefix);
     let node = NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -205,31 +269,5 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
         describe(status),
         tail(&stderr, 1)
     ));
-
-    r.measure("services matching and attached", matching as f64, "of 7");
-    r.measure("telemetry headers checked", tele as f64, "");
-    r.measure("command headers checked", cmds as f64, "");
-    r.measure("state headers checked", states as f64, "");
-    r.measure(
-        "headers failing validation",
-        (tele_bad + cmds_bad as u64 + states_bad) as f64,
-        "",
-    );
-    r.measure(
-        "foreign-schema daemon exit code",
-        code.map_or(-1.0, |c| c as f64),
-        "",
-    );
-    r.measured = format!(
-        "{matching}/7 services v{version} {layout}; {} bad headers of {}; foreign schema → {}",
-        tele_bad + cmds_bad as u64 + states_bad,
-        tele + cmds + states as usize,
-        describe(status)
-    );
-    r.threshold = "7/7 services; 0 bad headers; foreign schema → exit 3".into();
-    r.decide(
-        &fails,
-        "services carry this build's schema and both peers attached; a foreign schema is refused at start-up",
-    );
-    Ok(r)
+    Ok(status)
 }

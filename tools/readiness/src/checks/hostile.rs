@@ -15,7 +15,7 @@ use gaitd_schema::{
 };
 
 use super::not_ready;
-use crate::analysis::{misses, not_in_state, rate_stats, state_name, MissCause};
+use crate::analysis::{misses, not_in_state, rate_stats, state_name, MissCause, RateStats};
 use crate::cli::Check;
 use crate::observer::Phase;
 use crate::report::CheckResult;
@@ -70,7 +70,7 @@ fn send_counted(
 ) -> Result<()> {
     let session = s.session()?;
     let before = s.last_telemetry().ok_or_else(|| anyhow!("no telemetry"))?.rejects[case.reason as usize];
-    let t0 = gaitd_ipc::monotonic_ns();
+    let t0 = gaitd_rt::monotonic_ns();
     send(s)?;
     t.sent[case.reason as usize] += 1;
     let seen = s.wait_for(COUNT_TIMEOUT, |sh| {
@@ -116,21 +116,21 @@ fn next_like_sim(s: &Suite) -> Result<LowState> {
         .with(|sh| sh.states.latest().copied())
         .ok_or_else(|| anyhow!("no simulator state recorded"))?;
     m.header.seq += 1;
-    m.header.stamp_ns = gaitd_ipc::monotonic_ns();
+    m.header.stamp_ns = gaitd_rt::monotonic_ns();
     Ok(m)
 }
 
 fn operator_like(seq: u64) -> OperatorCmd {
     let mut m = OperatorCmd::empty(0x5eed);
     m.header.seq = seq;
-    m.header.stamp_ns = gaitd_ipc::monotonic_ns();
+    m.header.stamp_ns = gaitd_rt::monotonic_ns();
     m
 }
 
 type StateFault = (&'static str, RejectReason, fn(&mut LowState));
 type OperatorFault = (&'static str, RejectReason, fn(&mut OperatorCmd));
 
-const STATE_FAULTS: [StateFault; 9] = [
+const STATE_FAULTS: [StateFault; 10] = [
     ("NaN joint velocity", RejectReason::NonFinite, |m| {
         m.dq[3] = f32::NAN
     }),
@@ -156,6 +156,15 @@ const STATE_FAULTS: [StateFault; 9] = [
     ("LowCmd kind on the state topic", RejectReason::WrongKind, |m| {
         m.header.kind = MessageKind::LowCmd as u32
     }),
+    // A second simulator (or a hijacker) while the real one is live.
+    (
+        "a valid state of another session",
+        RejectReason::ForeignSession,
+        |m| {
+            m.header.session ^= 0x5a5a;
+            m.header.seq = 1
+        },
+    ),
 ];
 
 const OPERATOR_FAULTS: [OperatorFault; 6] = [
@@ -181,19 +190,53 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
     let base = s.last_telemetry().ok_or_else(|| anyhow!("no telemetry"))?;
 
     // A: the simulator runs; content and header faults.
-    let ta0 = gaitd_ipc::monotonic_ns();
+    live_faults(s, session, &mut tally, &mut r, &mut fails)?;
+    // B: the simulator paused; copies of its own states.
+    paused_copies(s, &mut tally, &mut r, &mut fails)?;
+    let got = counted_verdict(s, &base, &tally, &mut r, &mut fails)?;
+
+    // C: the flood.
+    let flood_summary = flood(s, &mut r, &mut fails)?;
+    r.measured = format!(
+        "{}/{} counted exactly; {flood_summary}",
+        got.iter().zip(&tally.sent).filter(|(a, b)| a == b).count(),
+        NUM_REJECT_REASONS
+    );
+    r.threshold = format!(
+        "every reason's counter += its sent count; STANDING; flood: 0 < counted ≤ sent, misses by a long tick ≤ {}{}, at rate ±{} %",
+        s.cfg.allow_missed,
+        if s.cfg.excuse_stalls { " (not counting machine stalls)" } else { "" },
+        super::ALIVE_TOL * 100.0
+    );
+    r.decide(
+        &fails,
+        "every hostile message was rejected and counted under its reason; the daemon kept standing and serving",
+    );
+    Ok(r)
+}
+
+/// A: every state and operator fault, one by one, while the simulator runs; the daemon must
+/// keep STANDING and answering the simulator's new states.
+fn live_faults(
+    s: &Suite,
+    session: u64,
+    tally: &mut Tally,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> Result<()> {
+    let ta0 = gaitd_rt::monotonic_ns();
     for (what, reason, fault) in STATE_FAULTS {
         let mut m = next_like_sim(s)?;
         fault(&mut m);
-        send_counted(s, &mut tally, &Case { what, reason }, |s| send_state(s, &m))?;
+        send_counted(s, tally, &Case { what, reason }, |s| send_state(s, &m))?;
     }
     for (i, (what, reason, fault)) in OPERATOR_FAULTS.into_iter().enumerate() {
         let mut m = operator_like(i as u64 + 1);
         fault(&mut m);
-        send_counted(s, &mut tally, &Case { what, reason }, |s| send_operator(s, &m))?;
+        send_counted(s, tally, &Case { what, reason }, |s| send_operator(s, &m))?;
     }
     s.sleep(Duration::from_millis(20))?;
-    let ta1 = gaitd_ipc::monotonic_ns();
+    let ta1 = gaitd_rt::monotonic_ns();
     let wa = s.telemetry_between(ta0, ta1);
     let (n, first) = not_in_state(&wa, cs::STANDING);
     if n > 0 {
@@ -227,71 +270,96 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
             answered.0, answered.1, answered.2
         ));
     }
+    Ok(())
+}
 
-    // B: the simulator paused; copies of its own states.
+/// B: pauses the simulator (SIGSTOP), sends copies of its own states, resumes it (SIGCONT,
+/// also after an error) and waits for STANDING again.
+fn paused_copies(
+    s: &mut Suite,
+    tally: &mut Tally,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> Result<()> {
     let sim_pid_ok = s.sim.as_mut().is_some_and(|p| p.signal(libc::SIGSTOP));
     if !sim_pid_ok {
         fails.push("the simulator is not running (cannot pause it)".into());
-    } else {
-        let result = (|| -> Result<()> {
-            s.sleep(Duration::from_millis(30))?;
-            let last = s
-                .last_telemetry()
-                .ok_or_else(|| anyhow!("no telemetry"))?
-                .state_seq;
-            let (repeat, olds) = s.obs.with(|sh| {
-                let repeat = sh.states.get(last).copied();
-                let olds: Vec<LowState> = (last.saturating_sub(200)..last.saturating_sub(20))
-                    .rev()
-                    .filter_map(|k| sh.states.get(k).copied())
-                    .step_by(25)
-                    .take(2)
-                    .collect();
-                (repeat, olds)
-            });
-            match repeat {
-                Some(m) => {
-                    for _ in 0..2 {
-                        let case = Case {
-                            what: "the daemon's last state again",
-                            reason: RejectReason::RepeatedSequence,
-                        };
-                        send_counted(s, &mut tally, &case, |s| send_state(s, &m))?;
-                    }
-                }
-                None => fails.push(format!(
-                    "the simulator's state {last} was not captured: no repeat sent"
-                )),
-            }
-            if olds.len() < 2 {
-                fails.push("too few old simulator states captured for the replay".into());
-            }
-            for m in olds {
-                let case = Case {
-                    what: "a replayed older simulator state",
-                    reason: RejectReason::StaleSequence,
-                };
-                send_counted(s, &mut tally, &case, |s| send_state(s, &m))?;
-            }
-            Ok(())
-        })();
-        if let Some(p) = s.sim.as_mut() {
-            p.signal(libc::SIGCONT);
-        }
-        result?;
-        let tcont = gaitd_ipc::monotonic_ns();
-        match s.wait_standing(tcont, STAND_BOUND)? {
-            Some(t) => r.measure(
-                "STANDING again after the pause",
-                t.header.stamp_ns.saturating_sub(tcont) as f64 * 1e-9,
-                "s",
-            ),
-            None => fails.push(format!(
-                "not STANDING {} s after the pause",
-                STAND_BOUND.as_secs()
-            )),
-        }
+        return Ok(());
     }
+    let result = send_copies(s, tally, fails);
+    if let Some(p) = s.sim.as_mut() {
+        p.signal(libc::SIGCONT);
+    }
+    result?;
+    let tcont = gaitd_rt::monotonic_ns();
+    match s.wait_standing(tcont, STAND_BOUND)? {
+        Some(t) => r.measure(
+            "STANDING again after the pause",
+            t.header.stamp_ns.saturating_sub(tcont) as f64 * 1e-9,
+            "s",
+        ),
+        None => fails.push(format!(
+            "not STANDING {} s after the pause",
+            STAND_BOUND.as_secs()
+        )),
+    }
+    Ok(())
+}
+
+/// With the simulator paused: the daemon's last state twice (repeated sequence) and two
+/// older ones (stale sequence).
+fn send_copies(s: &Suite, tally: &mut Tally, fails: &mut Vec<String>) -> Result<()> {
+    s.sleep(Duration::from_millis(30))?;
+    let last = s
+        .last_telemetry()
+        .ok_or_else(|| anyhow!("no telemetry"))?
+        .state_seq;
+    let (repeat, olds) = s.obs.with(|sh| {
+        let repeat = sh.states.get(last).copied();
+        let olds: Vec<LowState> = (last.saturating_sub(200)..last.saturating_sub(20))
+            .rev()
+            .filter_map(|k| sh.states.get(k).copied())
+            .step_by(25)
+            .take(2)
+            .collect();
+        (repeat, olds)
+    });
+    match repeat {
+        Some(m) => {
+            for _ in 0..2 {
+                let case = Case {
+                    what: "the daemon's last state again",
+                    reason: RejectReason::RepeatedSequence,
+                };
+                send_counted(s, tally, &case, |s| send_state(s, &m))?;
+            }
+        }
+        None => fails.push(format!(
+            "the simulator's state {last} was not captured: no repeat sent"
+        )),
+    }
+    if olds.len() < 2 {
+        fails.push("too few old simulator states captured for the replay".into());
+    }
+    for m in olds {
+        let case = Case {
+            what: "a replayed older simulator state",
+            reason: RejectReason::StaleSequence,
+        };
+        send_counted(s, tally, &case, |s| send_state(s, &m))?;
+    }
+    Ok(())
+}
+
+/// Every reason's counter must have risen by exactly the number sent of it since `base`.
+/// Returns the counted deltas.
+fn counted_verdict(
+    s: &Suite,
+    base: &Telemetry,
+    tally: &Tally,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> Result<Rejects> {
     s.sleep(Duration::from_millis(50))?;
     let after = s.last_telemetry().ok_or_else(|| anyhow!("no telemetry"))?;
     let got = delta(&base.rejects, &after.rejects);
@@ -325,25 +393,7 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
     );
     r.note(format!("sent: {}", show(&tally.sent)));
     r.note(format!("counted: {}", show(&got)));
-
-    // C: the flood.
-    let flood_summary = flood(s, &mut r, &mut fails)?;
-    r.measured = format!(
-        "{}/{} counted exactly; {flood_summary}",
-        got.iter().zip(&tally.sent).filter(|(a, b)| a == b).count(),
-        NUM_REJECT_REASONS
-    );
-    r.threshold = format!(
-        "every reason's counter += its sent count; STANDING; flood: 0 < counted ≤ sent, misses by a long tick ≤ {}{}, at rate ±{} %",
-        s.cfg.allow_missed,
-        if s.cfg.excuse_stalls { " (not counting machine stalls)" } else { "" },
-        super::ALIVE_TOL * 100.0
-    );
-    r.decide(
-        &fails,
-        "every hostile message was rejected and counted under its reason; the daemon kept standing and serving",
-    );
-    Ok(r)
+    Ok(got)
 }
 
 fn flood(s: &mut Suite, r: &mut CheckResult, fails: &mut Vec<String>) -> Result<String> {
@@ -358,9 +408,9 @@ fn flood(s: &mut Suite, r: &mut CheckResult, fails: &mut Vec<String>) -> Result<
     let mut m = next_like_sim(s)?;
     m.dq[0] = f32::NAN;
     let base: Telemetry = s.last_telemetry().ok_or_else(|| anyhow!("no telemetry"))?;
-    let t0 = gaitd_ipc::monotonic_ns();
+    let t0 = gaitd_rt::monotonic_ns();
     let sent = flood.send_for(m, FLOOD)?;
-    let t1 = gaitd_ipc::monotonic_ns();
+    let t1 = gaitd_rt::monotonic_ns();
     s.sleep(Duration::from_millis(50))?;
     let after = s.last_telemetry().ok_or_else(|| anyhow!("no telemetry"))?;
     let got = delta(&base.rejects, &after.rejects);
@@ -402,42 +452,7 @@ fn flood(s: &mut Suite, r: &mut CheckResult, fails: &mut Vec<String>) -> Result<
         ));
     }
     match &st {
-        Some(st) => {
-            r.measure("flood: daemon rate", st.hz, "Hz");
-            r.measure("flood: missed deadlines", st.missed as f64, "");
-            r.measure("flood: longest tick period", st.max_period_ms, "ms");
-            r.measure("flood: compute p99", st.compute_p99_us, "µs");
-            r.measure("flood: compute max", st.compute_max_us, "µs");
-            let m = misses(&w, s.cfg.period_ns());
-            let overruns: Vec<_> = m
-                .iter()
-                .filter(|x| x.cause == MissCause::Overrun)
-                .copied()
-                .collect();
-            let (machine, rest, _) = super::attribute(s, &overruns);
-            let counted = super::counted_misses(s, machine, rest);
-            r.measure(
-                "flood: missed deadlines by a long tick",
-                (machine + rest) as f64,
-                "",
-            );
-            r.measure("flood: of them during machine stalls", machine as f64, "");
-            for l in super::attribute(s, &m).2 {
-                r.note(format!("flood: missed: {l}"));
-            }
-            // A late wake-up cannot come from the flood: it runs in user space (no system
-            // call per send) at nice 19, so it cannot hold off the daemon's timer wake-up.
-            // A tick that itself ran a period long can.
-            if counted > s.cfg.allow_missed {
-                fails.push(format!(
-                    "flood: {} deadlines missed by a long tick ({machine} during machine stalls)",
-                    machine + rest
-                ));
-            }
-            if !super::alive(s, &w, st, r) {
-                fails.push(format!("flood: {:.2} Hz", st.hz));
-            }
-        }
+        Some(st) => flood_timing(s, &w, st, r, fails),
         None => fails.push("flood: no telemetry".into()),
     }
     Ok(format!(
@@ -445,6 +460,45 @@ fn flood(s: &mut Suite, r: &mut CheckResult, fails: &mut Vec<String>) -> Result<
         st.as_ref().map_or(0.0, |s| s.hz),
         st.as_ref().map_or(0, |s| s.missed)
     ))
+}
+
+/// The daemon's timing under the flood: its rate, and the deadlines missed by a long tick
+/// (a late wake-up cannot come from the flood).
+fn flood_timing(s: &Suite, w: &[Telemetry], st: &RateStats, r: &mut CheckResult, fails: &mut Vec<String>) {
+    r.measure("flood: daemon rate", st.hz, "Hz");
+    r.measure("flood: missed deadlines", st.missed as f64, "");
+    r.measure("flood: longest tick period", st.max_period_ms, "ms");
+    r.measure("flood: compute p99", st.compute_p99_us, "µs");
+    r.measure("flood: compute max", st.compute_max_us, "µs");
+    let m = misses(w, s.cfg.period_ns());
+    let overruns: Vec<_> = m
+        .iter()
+        .filter(|x| x.cause == MissCause::Overrun)
+        .copied()
+        .collect();
+    let (machine, rest, _) = super::attribute(s, &overruns);
+    let counted = super::counted_misses(s, machine, rest);
+    r.measure(
+        "flood: missed deadlines by a long tick",
+        (machine + rest) as f64,
+        "",
+    );
+    r.measure("flood: of them during machine stalls", machine as f64, "");
+    for l in super::attribute(s, &m).2 {
+        r.note(format!("flood: missed: {l}"));
+    }
+    // A late wake-up cannot come from the flood: it runs in user space (no system
+    // call per send) at nice 19, so it cannot hold off the daemon's timer wake-up.
+    // A tick that itself ran a period long can.
+    if counted > s.cfg.allow_missed {
+        fails.push(format!(
+            "flood: {} deadlines missed by a long tick ({machine} during machine stalls)",
+            machine + rest
+        ));
+    }
+    if !super::alive(s, w, st, r) {
+        fails.push(format!("flood: {:.2} Hz", st.hz));
+    }
 }
 
 #[cfg(test)]
@@ -463,14 +517,21 @@ mod tests {
         s
     }
 
-    /// Each fault is rejected for exactly the reason the check expects to see counted.
+    /// Each fault is rejected for exactly the reason the check expects to see counted, by a
+    /// receiver that follows the live simulator (its previous state accepted).
     #[test]
     fn each_fault_has_the_reason_it_is_counted_under() {
         assert_eq!(good().validate(), Ok(()));
         for (what, reason, fault) in STATE_FAULTS {
+            let mut tracker = gaitd_schema::SeqTracker::new();
+            let mut prev = good();
+            prev.header.seq -= 1;
+            tracker.check(&prev.header).unwrap();
+            tracker.set_current_live(true);
             let mut m = good();
             fault(&mut m);
-            assert_eq!(m.validate().map_err(|r| r.reason()), Err(reason), "{what}");
+            let got = gaitd_schema::validate::accept(&m, &mut tracker).map_err(|r| r.reason());
+            assert_eq!(got, Err(reason), "{what}");
         }
         for (what, reason, fault) in OPERATOR_FAULTS {
             let mut m = operator_like(1);
@@ -482,9 +543,15 @@ mod tests {
 
     #[test]
     fn deltas_wrap_and_show() {
-        let a = [1, 0, 0, 0, 0, 0, 0, 0];
-        let b = [3, 0, 0, 1, 0, 0, 0, 0];
-        assert_eq!(delta(&a, &b), [2, 0, 0, 1, 0, 0, 0, 0]);
+        // Any number of reasons: only version_mismatch (0) and non_finite (3) move.
+        let (mut a, mut b, mut d) = (
+            [0; NUM_REJECT_REASONS],
+            [0; NUM_REJECT_REASONS],
+            [0; NUM_REJECT_REASONS],
+        );
+        (a[0], b[0], b[3]) = (1, 3, 1);
+        (d[0], d[3]) = (2, 1);
+        assert_eq!(delta(&a, &b), d);
         assert_eq!(show(&delta(&a, &b)), "version_mismatch 2, non_finite 1");
     }
 }

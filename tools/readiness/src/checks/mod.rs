@@ -13,6 +13,7 @@ use gaitd_schema::Telemetry;
 
 use crate::analysis::{deadline_slots, describe_misses, misses, Miss, RateStats};
 use crate::cli::Check;
+use crate::observer::LimitsTally;
 use crate::report::{CheckResult, Verdict};
 use crate::suite::{DaemonExit, Suite};
 use gaitd_stallprobe as stallprobe;
@@ -65,7 +66,7 @@ pub fn ms(ns: u64) -> f64 {
 }
 
 pub fn since_s(from_ns: u64) -> f64 {
-    gaitd_ipc::monotonic_ns().saturating_sub(from_ns) as f64 * 1e-9
+    gaitd_rt::monotonic_ns().saturating_sub(from_ns) as f64 * 1e-9
 }
 
 /// What the stall probe saw over [from, to] (`gaitd_stallprobe::describe`).
@@ -163,24 +164,7 @@ pub fn finish(s: &mut Suite, last_exit: Option<&DaemonExit>) {
 
 fn limits_verdict(s: &Suite) -> CheckResult {
     let mut r = CheckResult::new(Check::Limits);
-    let (all, walk, cmds, sessions) = s.obs.with(|sh| {
-        let mut sessions: Vec<(u64, u64, u64, u64)> = Vec::new(); // session, min, max, count
-        for c in &sh.cmds {
-            match sessions.iter_mut().find(|x| x.0 == c.session) {
-                Some(x) => {
-                    x.1 = x.1.min(c.seq);
-                    x.2 = x.2.max(c.seq);
-                    x.3 += 1;
-                }
-                None => sessions.push((c.session, c.seq, c.seq, 1)),
-            }
-        }
-        (sh.limits.clone(), sh.limits_walk.clone(), sh.cmds.len(), sessions)
-    });
-    let published: u64 = sessions
-        .iter()
-        .map(|x| x.2.saturating_sub(x.1).saturating_add(1))
-        .fold(0, u64::saturating_add);
+    let (all, walk, cmds, sessions, published) = observed_commands(s);
     // With --excuse-stalls, commands answering a state the observer skipped (it existed: its
     // neighbours were read) leave the denominator; every other unmatched one still counts.
     let excused = if s.cfg.excuse_stalls { all.servo_unseen } else { 0 };
@@ -190,38 +174,7 @@ fn limits_verdict(s: &Suite) -> CheckResult {
     } else {
         0.0
     };
-    r.measure("commands checked", all.checked as f64, "");
-    r.measure(
-        "commands published by the daemons (from their sequence numbers)",
-        published as f64,
-        "",
-    );
-    r.measure("servo commands", all.servo as f64, "");
-    r.measure(
-        "servo commands matched to their state",
-        all.servo_matched as f64,
-        "",
-    );
-    r.measure(
-        "servo commands whose state the observer skipped",
-        all.servo_unseen as f64,
-        "",
-    );
-    r.measure("commands violating a limit", all.violating as f64, "");
-    r.measure("worst servo |τ_PD|/limit", all.worst_servo_ratio, "");
-    r.measure(
-        "commands with a joint at ≥ 99 % of its torque limit",
-        all.at_limit as f64,
-        "",
-    );
-    r.measure("walk-phase commands checked", walk.checked as f64, "");
-    r.measure(
-        "walk-phase commands at ≥ 99 % of a torque limit",
-        walk.at_limit as f64,
-        "",
-    );
-    r.measure("walk-phase worst servo |τ_PD|/limit", walk.worst_servo_ratio, "");
-    r.measure("worst damping kd·|dq|/limit", all.worst_damping_ratio, "");
+    limits_measures(&mut r, &all, &walk, published);
     r.measured = format!(
         "{} cmds ({} servo, {:.1} % matched), {} violating, worst |τ|/limit {:.3} (walk {:.3})",
         all.checked,
@@ -246,8 +199,7 @@ fn limits_verdict(s: &Suite) -> CheckResult {
         r.note(format!("violation: {e}"));
     }
     r.note(format!(
-        "{cmds} commands received of {published} published ({} daemon sessions)",
-        sessions.len()
+        "{cmds} commands received of {published} published ({sessions} daemon sessions)"
     ));
     let mut fails = Vec::new();
     if all.checked == 0 {
@@ -280,6 +232,64 @@ fn limits_verdict(s: &Suite) -> CheckResult {
         "every observed command was inside the joint, gain, speed and torque limits at the state it answered",
     );
     r
+}
+
+/// The observer's limits tallies (all commands, the WALK phase's), the commands it received,
+/// the daemon sessions they came from, and how many those sessions published (from their
+/// sequence numbers).
+fn observed_commands(s: &Suite) -> (LimitsTally, LimitsTally, usize, usize, u64) {
+    let (all, walk, cmds, sessions) = s.obs.with(|sh| {
+        let mut sessions: Vec<(u64, u64, u64, u64)> = Vec::new(); // session, min, max, count
+        for c in &sh.cmds {
+            match sessions.iter_mut().find(|x| x.0 == c.session) {
+                Some(x) => {
+                    x.1 = x.1.min(c.seq);
+                    x.2 = x.2.max(c.seq);
+                    x.3 += 1;
+                }
+                None => sessions.push((c.session, c.seq, c.seq, 1)),
+            }
+        }
+        (sh.limits.clone(), sh.limits_walk.clone(), sh.cmds.len(), sessions)
+    });
+    let published: u64 = sessions
+        .iter()
+        .map(|x| x.2.saturating_sub(x.1).saturating_add(1))
+        .fold(0, u64::saturating_add);
+    (all, walk, cmds, sessions.len(), published)
+}
+
+/// The limits check's numbers: every observed command (`all`), the WALK phase's (`walk`),
+/// and the commands the daemons published.
+fn limits_measures(r: &mut CheckResult, all: &LimitsTally, walk: &LimitsTally, published: u64) {
+    for (name, value) in [
+        ("commands checked", all.checked as f64),
+        (
+            "commands published by the daemons (from their sequence numbers)",
+            published as f64,
+        ),
+        ("servo commands", all.servo as f64),
+        ("servo commands matched to their state", all.servo_matched as f64),
+        (
+            "servo commands whose state the observer skipped",
+            all.servo_unseen as f64,
+        ),
+        ("commands violating a limit", all.violating as f64),
+        ("worst servo |τ_PD|/limit", all.worst_servo_ratio),
+        (
+            "commands with a joint at ≥ 99 % of its torque limit",
+            all.at_limit as f64,
+        ),
+        ("walk-phase commands checked", walk.checked as f64),
+        (
+            "walk-phase commands at ≥ 99 % of a torque limit",
+            walk.at_limit as f64,
+        ),
+        ("walk-phase worst servo |τ_PD|/limit", walk.worst_servo_ratio),
+        ("worst damping kd·|dq|/limit", all.worst_damping_ratio),
+    ] {
+        r.measure(name, value, "");
+    }
 }
 
 /// A check that could not start because the system was not ready.

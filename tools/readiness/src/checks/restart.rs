@@ -13,7 +13,7 @@ use std::time::Duration;
 use anyhow::Result;
 use gaitd_schema::{controller_state as cs, operator_mode};
 
-use super::stale::{episode, judge};
+use super::stale::{episode, judge, Episode};
 use super::{alive, not_ready};
 use crate::analysis::{first_in_state, rate_stats, transitions};
 use crate::cli::Check;
@@ -31,9 +31,9 @@ const RATE_WINDOW: Duration = Duration::from_secs(1);
 
 /// Rate over `RATE_WINDOW` from now, into `r`.
 fn rate_after(s: &Suite, r: &mut CheckResult, fails: &mut Vec<String>, what: &str) -> Result<f64> {
-    let t0 = gaitd_ipc::monotonic_ns();
+    let t0 = gaitd_rt::monotonic_ns();
     s.sleep(RATE_WINDOW)?;
-    let w = s.telemetry_between(t0, gaitd_ipc::monotonic_ns());
+    let w = s.telemetry_between(t0, gaitd_rt::monotonic_ns());
     match rate_stats(&w) {
         Some(st) => {
             r.measure(&format!("rate {what}"), st.hz, "Hz");
@@ -63,7 +63,7 @@ pub fn daemon(s: &mut Suite) -> Result<CheckResult> {
     let old = s.session()?;
     let was = s.last_telemetry().map(|t| t.controller_state);
     let mut fails = Vec::new();
-    let term_ns = gaitd_ipc::monotonic_ns();
+    let term_ns = gaitd_rt::monotonic_ns();
     let Some(d) = s.daemon.as_mut() else {
         return not_ready(Check::DaemonRestart, anyhow::anyhow!("no daemon"));
     };
@@ -76,6 +76,53 @@ pub fn daemon(s: &mut Suite) -> Result<CheckResult> {
             STOP_BOUND.as_secs()
         ));
     }
+    let (exit_status, damping_after) = judge_stop(s, old, term_ns, stop_s, was, &mut r, &mut fails)?;
+
+    // The new daemon: history gives it the suite's last operator command (STAND).
+    s.operator(operator_mode::STAND, 0.0)?;
+    let startup = match s.start_daemon() {
+        Ok(d) => d,
+        Err(e) => {
+            fails.push(format!("the new daemon did not start: {e:#}"));
+            r.measured = "new daemon did not start".into();
+            r.decide(&fails, "");
+            return Ok(r);
+        }
+    };
+    r.measure("new daemon: spawn → first tick", startup.as_secs_f64(), "s");
+    let stand_s = new_daemon_stands(s, &mut r, &mut fails)?;
+    let hz = rate_after(s, &mut r, &mut fails, "after the restart")?;
+    let w = s.telemetry_between(0, u64::MAX);
+    r.note(format!("new daemon: {}", transitions(&w, 8)));
+    r.measured = format!(
+        "{exit_status} after {stop_s:.2} s, {damping_after} damping cmds; new: STANDING {} s after first state, {hz:.2} Hz",
+        stand_s.map_or("?".into(), |x| format!("{x:.2}"))
+    );
+    r.threshold = format!(
+        "exit 0 within {} s, ≥ 1 command after SIGTERM, all DAMPING; STANDING ≤ {} s after first state; rate ±{} %",
+        STOP_BOUND.as_secs(),
+        STAND_BOUND.as_secs(),
+        super::ALIVE_TOL * 100.0
+    );
+    r.decide(
+        &fails,
+        "clean stop with damping; the new daemon stood and ticked at rate",
+    );
+    Ok(r)
+}
+
+/// The SIGTERMed daemon (session `old`, signalled at `term_ns`, in state `was`): exit 0, and
+/// every command it sent after the signal all-DAMPING. Returns its exit status as text and
+/// how many damping commands it sent after the signal.
+fn judge_stop(
+    s: &mut Suite,
+    old: u64,
+    term_ns: u64,
+    stop_s: f64,
+    was: Option<u32>,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> Result<(String, usize)> {
     let exit = s.stop_daemon();
     let code = exit.as_ref().and_then(|e| e.code);
     if code != Some(0) {
@@ -107,19 +154,15 @@ pub fn daemon(s: &mut Suite) -> Result<CheckResult> {
         was.map_or("?", crate::analysis::state_name),
         exit.as_ref().map_or(String::new(), |e| e.status.clone())
     ));
+    Ok((
+        exit.as_ref().map_or("?".into(), |e| e.status.clone()),
+        damping_after,
+    ))
+}
 
-    // The new daemon: history gives it the suite's last operator command (STAND).
-    s.operator(operator_mode::STAND, 0.0)?;
-    let startup = match s.start_daemon() {
-        Ok(d) => d,
-        Err(e) => {
-            fails.push(format!("the new daemon did not start: {e:#}"));
-            r.measured = "new daemon did not start".into();
-            r.decide(&fails, "");
-            return Ok(r);
-        }
-    };
-    r.measure("new daemon: spawn → first tick", startup.as_secs_f64(), "s");
+/// The new daemon's first state within 10 s, then STANDING within [`STAND_BOUND`] of it.
+/// Returns the seconds from its first state to STANDING.
+fn new_daemon_stands(s: &Suite, r: &mut CheckResult, fails: &mut Vec<String>) -> Result<Option<f64>> {
     let session = s.session()?;
     let first_state = s.wait_for(Duration::from_secs(10), |sh| {
         sh.telemetry
@@ -148,25 +191,7 @@ pub fn daemon(s: &mut Suite) -> Result<CheckResult> {
             }
         }
     }
-    let hz = rate_after(s, &mut r, &mut fails, "after the restart")?;
-    let w = s.telemetry_between(0, u64::MAX);
-    r.note(format!("new daemon: {}", transitions(&w, 8)));
-    r.measured = format!(
-        "{} after {stop_s:.2} s, {damping_after} damping cmds; new: STANDING {} s after first state, {hz:.2} Hz",
-        exit.as_ref().map_or("?".into(), |e| e.status.clone()),
-        stand_s.map_or("?".into(), |x| format!("{x:.2}"))
-    );
-    r.threshold = format!(
-        "exit 0 within {} s, ≥ 1 command after SIGTERM, all DAMPING; STANDING ≤ {} s after first state; rate ±{} %",
-        STOP_BOUND.as_secs(),
-        STAND_BOUND.as_secs(),
-        super::ALIVE_TOL * 100.0
-    );
-    r.decide(
-        &fails,
-        "clean stop with damping; the new daemon stood and ticked at rate",
-    );
-    Ok(r)
+    Ok(stand_s)
 }
 
 pub fn sim(s: &mut Suite) -> Result<CheckResult> {
@@ -177,22 +202,62 @@ pub fn sim(s: &mut Suite) -> Result<CheckResult> {
     s.obs.set_phase(Phase::Faults);
     let session = s.session()?;
     let mut fails = Vec::new();
-    let kill_ns = gaitd_ipc::monotonic_ns();
+    let kill_ns = gaitd_rt::monotonic_ns();
     let status = s.sim.as_mut().and_then(|p| p.kill());
     s.sim = None;
     r.note(format!("simulator: {}", describe(status)));
     s.sleep(OUTAGE)?;
-    let end_ns = gaitd_ipc::monotonic_ns();
+    let end_ns = gaitd_rt::monotonic_ns();
+    let ep = judge_outage(s, kill_ns, end_ns, &mut r, &mut fails);
+    let stand_s = new_sim_stands(s, session, &mut r, &mut fails)?;
+    if s.daemon_session != Some(session) || !s.daemon_running() {
+        fails.push("the daemon did not survive (its session changed or it exited)".into());
+    }
+    let ticks = s.telemetry_between(kill_ns.saturating_sub(10_000_000), gaitd_rt::monotonic_ns());
+    r.note(format!("controller: {}", transitions(&ticks, 8)));
+    let gaps = rate_stats(&ticks).map_or(0, |st| st.tick_gaps);
+    if gaps > 0 {
+        fails.push(format!(
+            "{gaps} of the daemon's ticks not received across the restart"
+        ));
+    }
+    r.measured = format!(
+        "daemon alive, {} ticks to damping, damping while dead; STANDING {} s after the new simulator's first state",
+        ep.result.as_ref().map_or("?".into(), |x| x.ticks().to_string()),
+        stand_s.map_or("?".into(), |x| format!("{x:.2}"))
+    );
+    r.threshold = format!(
+        "daemon alive, at rate ±{} %; ≤ {} ticks to damping, damping while no state; STANDING ≤ {} s",
+        super::ALIVE_TOL * 100.0,
+        super::stale::MAX_STALE_TICKS,
+        STAND_BOUND.as_secs()
+    );
+    r.decide(
+        &fails,
+        "the daemon survived the simulator's death safely and stood the new robot up",
+    );
+    Ok(r)
+}
+
+/// The daemon over the simulator's outage [kill_ns, end_ns]: alive, damping in time and for
+/// as long as no state comes, ticking at rate. Returns the damping episode.
+fn judge_outage(
+    s: &mut Suite,
+    kill_ns: u64,
+    end_ns: u64,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> Episode {
     if !s.daemon_running() {
         fails.push("the daemon died with the simulator".into());
     }
     let ep = episode(s, kill_ns, end_ns);
-    judge(&ep, &mut r, &mut fails);
+    judge(&ep, r, fails);
     let w = s.telemetry_between(kill_ns, end_ns);
     match rate_stats(&w) {
         Some(st) => {
             r.measure("rate without a simulator", st.hz, "Hz");
-            if !alive(s, &w, &st, &mut r) || st.tick_gaps > 0 {
+            if !alive(s, &w, &st, r) || st.tick_gaps > 0 {
                 fails.push(format!(
                     "without a simulator: {:.2} Hz, {} ticks not received",
                     st.hz, st.tick_gaps
@@ -201,8 +266,18 @@ pub fn sim(s: &mut Suite) -> Result<CheckResult> {
         }
         None => fails.push("no telemetry without a simulator".into()),
     }
+    ep
+}
 
-    let restart_ns = gaitd_ipc::monotonic_ns();
+/// A new simulator, and the daemon (`session`) STANDING within [`STAND_BOUND`] of its first
+/// state. Returns the seconds from that state to STANDING.
+fn new_sim_stands(
+    s: &mut Suite,
+    session: u64,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> Result<Option<f64>> {
+    let restart_ns = gaitd_rt::monotonic_ns();
     let mut stand_s = None;
     match s.start_sim() {
         Err(e) => fails.push(format!("the new simulator did not start: {e:#}")),
@@ -229,31 +304,5 @@ pub fn sim(s: &mut Suite) -> Result<CheckResult> {
             }
         }
     }
-    if s.daemon_session != Some(session) || !s.daemon_running() {
-        fails.push("the daemon did not survive (its session changed or it exited)".into());
-    }
-    let ticks = s.telemetry_between(kill_ns.saturating_sub(10_000_000), gaitd_ipc::monotonic_ns());
-    r.note(format!("controller: {}", transitions(&ticks, 8)));
-    let gaps = rate_stats(&ticks).map_or(0, |st| st.tick_gaps);
-    if gaps > 0 {
-        fails.push(format!(
-            "{gaps} of the daemon's ticks not received across the restart"
-        ));
-    }
-    r.measured = format!(
-        "daemon alive, {} ticks to damping, damping while dead; STANDING {} s after the new simulator's first state",
-        ep.result.as_ref().map_or("?".into(), |x| x.ticks().to_string()),
-        stand_s.map_or("?".into(), |x| format!("{x:.2}"))
-    );
-    r.threshold = format!(
-        "daemon alive, at rate ±{} %; ≤ {} ticks to damping, damping while no state; STANDING ≤ {} s",
-        super::ALIVE_TOL * 100.0,
-        super::stale::MAX_STALE_TICKS,
-        STAND_BOUND.as_secs()
-    );
-    r.decide(
-        &fails,
-        "the daemon survived the simulator's death safely and stood the new robot up",
-    );
-    Ok(r)
+    Ok(stand_s)
 }

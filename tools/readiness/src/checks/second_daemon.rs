@@ -2,15 +2,16 @@
 //! exits 4 saying "already running" within 10 s, publishes nothing, and the first one keeps
 //! ticking (same session, consecutive ticks at rate, no restart).
 
+use std::process::ExitStatus;
 use std::time::Duration;
 
 use anyhow::Result;
 use gaitd_schema::controller_state as cs;
 
 use super::{alive, not_ready};
-use crate::analysis::{rate_stats, state_counts};
+use crate::analysis::{rate_stats, state_counts, RateStats};
 use crate::cli::Check;
-use crate::procs::{describe, tail};
+use crate::procs::{describe, tail, Managed};
 use crate::report::CheckResult;
 use crate::suite::Suite;
 
@@ -26,23 +27,10 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
     let prefix = s.cfg.prefix.clone();
     let mut second = s.spawn_extra_daemon("gaitd-second", &prefix)?;
     let t0 = second.spawned_ns;
-    let mut status = None;
-    while second.spawned.elapsed() < BOUND {
-        s.interrupted()?;
-        status = second.poll();
-        if status.is_some() {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    let took = second.spawned.elapsed().as_secs_f64();
-    let killed = status.is_none();
-    if killed {
-        status = second.kill();
-    }
+    let (status, killed, took) = wait_refused(s, &mut second)?;
     // Let the first daemon's next ticks arrive, then judge the whole period.
     s.sleep(Duration::from_millis(300))?;
-    let t1 = gaitd_ipc::monotonic_ns();
+    let t1 = gaitd_rt::monotonic_ns();
     let stderr = second.stderr_text();
     let code = status.and_then(|s| s.code());
     let mut fails = Vec::new();
@@ -63,6 +51,62 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
             tail(&stderr, 2)
         ));
     }
+    let (stats, others) = first_meanwhile(s, session, t0, t1, &mut r, &mut fails);
+    r.measure("second daemon exit code", code.map_or(-1.0, |c| c as f64), "");
+    r.measure("second daemon ran for", took, "s");
+    r.measure("messages published by the second daemon", others as f64, "");
+    r.note(format!(
+        "second daemon: {} after {took:.2} s: {}",
+        describe(status),
+        tail(&stderr, 1)
+    ));
+    r.measured = format!(
+        "second → {} after {took:.2} s; first: {:.1} Hz, {} ticks, {} published by the second",
+        describe(status),
+        stats.as_ref().map_or(0.0, |s| s.hz),
+        stats.as_ref().map_or(0, |s| s.ticks),
+        others
+    );
+    r.threshold = format!(
+        "exit 4 'already running' within {} s; first ticking on (same session, at rate ±{} %, no restart); nothing published by the second",
+        BOUND.as_secs(),
+        super::ALIVE_TOL * 100.0
+    );
+    r.decide(&fails, "the second daemon was refused; the first kept ticking");
+    Ok(r)
+}
+
+/// Waits up to [`BOUND`] for the second daemon to exit, killing it after. Returns its exit
+/// status, whether it had to be killed, and how long it ran (s).
+fn wait_refused(s: &Suite, second: &mut Managed) -> Result<(Option<ExitStatus>, bool, f64)> {
+    let mut status = None;
+    while second.spawned.elapsed() < BOUND {
+        s.interrupted()?;
+        status = second.poll();
+        if status.is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let took = second.spawned.elapsed().as_secs_f64();
+    let killed = status.is_none();
+    if killed {
+        status = second.kill();
+    }
+    Ok((status, killed, took))
+}
+
+/// The first daemon (`session`) over [t0, t1]: still running, ticking at rate without gaps
+/// or a restart, and nothing published by another. Returns its rate and the messages others
+/// published.
+fn first_meanwhile(
+    s: &mut Suite,
+    session: u64,
+    t0: u64,
+    t1: u64,
+    r: &mut CheckResult,
+    fails: &mut Vec<String>,
+) -> (Option<RateStats>, usize) {
     let (w, other_tele, other_cmds) = s.obs.with(|sh| {
         let w = sh.telemetry_between(session, t0, t1);
         let other_tele = sh
@@ -91,7 +135,7 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
                     st.tick_gaps
                 ));
             }
-            if !alive(s, &w, st, &mut r) {
+            if !alive(s, &w, st, r) {
                 fails.push(format!("the first daemon ticked at {:.1} Hz", st.hz));
             }
             r.measure("first daemon ticks meanwhile", st.ticks as f64, "");
@@ -116,30 +160,5 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
         "first daemon's controller meanwhile: {}",
         state_counts(&w)
     ));
-    r.measure("second daemon exit code", code.map_or(-1.0, |c| c as f64), "");
-    r.measure("second daemon ran for", took, "s");
-    r.measure(
-        "messages published by the second daemon",
-        (other_tele + other_cmds) as f64,
-        "",
-    );
-    r.note(format!(
-        "second daemon: {} after {took:.2} s: {}",
-        describe(status),
-        tail(&stderr, 1)
-    ));
-    r.measured = format!(
-        "second → {} after {took:.2} s; first: {:.1} Hz, {} ticks, {} published by the second",
-        describe(status),
-        stats.as_ref().map_or(0.0, |s| s.hz),
-        stats.as_ref().map_or(0, |s| s.ticks),
-        other_tele + other_cmds
-    );
-    r.threshold = format!(
-        "exit 4 'already running' within {} s; first ticking on (same session, at rate ±{} %, no restart); nothing published by the second",
-        BOUND.as_secs(),
-        super::ALIVE_TOL * 100.0
-    );
-    r.decide(&fails, "the second daemon was refused; the first kept ticking");
-    Ok(r)
+    (stats, other_tele + other_cmds)
 }

@@ -128,14 +128,14 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
     }
     s.obs.set_phase(Phase::Faults);
     let mut fails = Vec::new();
-    let stop_ns = gaitd_ipc::monotonic_ns();
+    let stop_ns = gaitd_rt::monotonic_ns();
     if !s.sim.as_mut().is_some_and(|p| p.signal(libc::SIGSTOP)) {
         fails.push("the simulator is not running".to_string());
         r.decide(&fails, "");
         return Ok(r);
     }
     let slept = s.sleep(PAUSE);
-    let cont_ns = gaitd_ipc::monotonic_ns();
+    let cont_ns = gaitd_rt::monotonic_ns();
     if let Some(p) = s.sim.as_mut() {
         p.signal(libc::SIGCONT);
     }
@@ -143,7 +143,7 @@ pub fn run(s: &mut Suite) -> Result<CheckResult> {
     let stood = s.wait_standing(cont_ns, STAND_BOUND)?;
 
     let ep = episode(s, stop_ns, cont_ns);
-    let after = s.telemetry_between(stop_ns.saturating_sub(10_000_000), gaitd_ipc::monotonic_ns());
+    let after = s.telemetry_between(stop_ns.saturating_sub(10_000_000), gaitd_rt::monotonic_ns());
     r.note(format!("controller: {}", transitions(&after, 8)));
     let n = judge(&ep, &mut r, &mut fails);
     let stale = s.telemetry_between(stop_ns, cont_ns);

@@ -20,18 +20,19 @@
 use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use gaitd::controller::{damping, enforce_limits};
-use gaitd::timer::{Schedule, TickTimes};
 use gaitd_expert::{Command, Expert, ExpertConfig, Gait, Observation};
-use gaitd_ipc::{monotonic_ns, Ipc, IpcError, Listener, Notifier, Publisher, Subscriber, Wake};
-use gaitd_schema::validate::{accept, SeqEvent, VX_MAX, VY_MAX, YAW_RATE_MAX};
+use gaitd_go1::damping;
+use gaitd_host::{Clocking, Controller, Host, HostConfig, Inputs, RunLimits, StepReport};
+use gaitd_ipc::Ipc;
+use gaitd_rt::monotonic_ns;
+use gaitd_schema::validate::{VX_MAX, VY_MAX, YAW_RATE_MAX};
 use gaitd_schema::{
-    controller_state, operator_mode, LowCmd, LowState, Message, OperatorCmd, RejectCounts, SeqTracker,
-    SimTruth, Telemetry, NUM_REJECT_REASONS,
+    controller_state, operator_mode, plan_fallback, LowCmd, LowState, OperatorCmd, RejectCounts, SimTruth,
+    Telemetry,
 };
 
 /// Consecutive ticks without complete inputs after which the expert damps instead of holding.
@@ -106,8 +107,6 @@ struct Settings {
     /// The command until an operator command arrives; its gait also serves when one does not
     /// fix the gait.
     default_cmd: Command,
-    damping_kd: f32,
-    shutdown_damping_ticks: u32,
 }
 
 impl Settings {
@@ -150,8 +149,6 @@ impl Settings {
             Some(p) => ExpertConfig::from_file(p).map_err(|e| format!("config {e}"))?,
             None => ExpertConfig::default(),
         };
-        // The daemon's damping, so both controllers make the robot safe the same way.
-        let daemon = gaitd::config::Config::default();
         Ok(Settings {
             lockstep: a.lockstep,
             rate_hz: a.rate_hz,
@@ -163,13 +160,30 @@ impl Settings {
                 yaw_rate: a.yaw_rate,
                 gait,
             },
-            damping_kd: daemon.damping_kd,
-            shutdown_damping_ticks: daemon.shutdown_damping_ticks,
         })
     }
 
     fn period_s(&self) -> f64 {
         1.0 / self.rate_hz
+    }
+
+    /// The host around the expert: the daemon's damping, limits and bounds.
+    fn host(&self) -> HostConfig {
+        let period_ns = (1e9 / self.rate_hz).round() as u64;
+        HostConfig {
+            clocking: if self.lockstep {
+                Clocking::Lockstep
+            } else {
+                Clocking::Realtime { period_ns }
+            },
+            period_ns,
+            damping_kd: gaitd_host::DAMPING_KD,
+            shutdown_damping_ticks: gaitd_host::SHUTDOWN_DAMPING_TICKS,
+            session_stale_ns: gaitd_host::SESSION_TAKEOVER_NS,
+            truth: true,
+            alloc_count_after_ticks: self.rate_hz as u64,
+            record: None,
+        }
     }
 }
 
@@ -197,21 +211,23 @@ pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
             return Ok(3);
         }
     };
-    let mut control = match ExpertLoop::new(settings, &ipc) {
-        Ok(c) => c,
+    let host_cfg = settings.host();
+    let mut host = match Host::new(host_cfg, &ipc, ExpertController::new(settings)) {
+        Ok(h) => h,
         Err(e) => {
             eprintln!("gaitd-expert run: {e}");
             return Ok(3);
         }
     };
-    let c = control.settings.default_cmd;
+    let st = &host.controller().settings;
+    let c = st.default_cmd;
     eprintln!(
         "gaitd-expert run: prefix {prefix}, {}, gait {:?} at {} Hz, command vx {} vy {} yaw rate {} until an \
          operator command arrives",
-        if control.settings.lockstep {
+        if st.lockstep {
             "lockstep".to_string()
         } else {
-            format!("real time at {} Hz", control.settings.rate_hz)
+            format!("real time at {} Hz", st.rate_hz)
         },
         c.gait.theta,
         c.gait.freq_hz,
@@ -219,8 +235,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
         c.vy,
         c.yaw_rate
     );
-    let result = control.run(&shutdown);
-    print!("{}", control.summary());
+    let limits = RunLimits {
+        max_ticks: None,
+        max_duration: (!st.lockstep && st.duration_s > 0.0)
+            .then(|| std::time::Duration::from_secs_f64(st.duration_s)),
+    };
+    let result = host.run(&shutdown, limits);
+    print!("{}", summary(&host));
     let _ = std::io::stdout().flush();
     match result {
         Ok(()) => Ok(0),
@@ -231,19 +252,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<i32> {
     }
 }
 
-struct Ports {
-    state_sub: Subscriber<LowState>,
-    truth_sub: Subscriber<SimTruth>,
-    operator_sub: Subscriber<OperatorCmd>,
-    cmd_pub: Publisher<LowCmd>,
-    telemetry_pub: Publisher<Telemetry>,
-    cmd_ready: Notifier,
-    state_ready: Listener,
-}
-
 #[derive(Default)]
 struct Stats {
-    ticks: u64,
     expert_steps: u64,
     hold_ticks: u64,
     damping_ticks: u64,
@@ -255,11 +265,6 @@ struct Stats {
     missing_state_ticks: u64,
     /// Lockstep: states re-sent by the simulator (same time, new number), answered again.
     resent_states: u64,
-    missed_deadlines: u64,
-    peer_restarts: u64,
-    rejects_state: [u32; NUM_REJECT_REASONS],
-    rejects_truth: [u32; NUM_REJECT_REASONS],
-    rejects_operator: [u32; NUM_REJECT_REASONS],
     /// Of experts replaced after a simulator restart (the current one keeps its own).
     mpc_solves: u64,
     mpc_failures: u64,
@@ -267,10 +272,6 @@ struct Stats {
     step_ns_max: u64,
     /// Simulated time answered in this session, s.
     answered_s: f64,
-}
-
-fn count(c: &mut [u32; NUM_REJECT_REASONS], r: gaitd_schema::RejectReason) {
-    c[r as usize] = c[r as usize].saturating_add(1);
 }
 
 /// The state of one simulator session.
@@ -284,28 +285,16 @@ struct Session {
     answered_time: Option<f64>,
 }
 
-struct ExpertLoop {
+/// The expert as a controller of the host: its decision per tick, nothing of the ports.
+struct ExpertController {
     settings: Settings,
-    ports: Ports,
     expert: Option<Expert>,
     expert_dt: Option<f64>,
     session: Session,
-    state: LowState,
-    state_seq: SeqTracker,
-    fresh_state: bool,
-    /// When the newest state arrived, monotonic ns.
-    state_rx_ns: u64,
-    truth: Option<SimTruth>,
-    truth_seq: SeqTracker,
-    operator: Option<OperatorCmd>,
-    operator_seq: SeqTracker,
     /// Consecutive ticks without complete inputs.
     missing: u32,
     /// Why the expert damps for good, if it does.
     latched: Option<Latch>,
-    cmd: LowCmd,
-    telemetry: Telemetry,
-    prev_wake_ns: u64,
     stats: Stats,
     started: Instant,
 }
@@ -338,120 +327,31 @@ enum Action {
     Damp,
 }
 
-impl ExpertLoop {
-    fn new(settings: Settings, ipc: &Ipc) -> Result<ExpertLoop, IpcError> {
-        let session = gaitd_ipc::new_session_id();
-        let ports = Ports {
-            state_sub: ipc.subscriber()?,
-            truth_sub: ipc.subscriber()?,
-            operator_sub: ipc.subscriber()?,
-            cmd_pub: ipc.publisher(session)?,
-            telemetry_pub: ipc.publisher(session)?,
-            cmd_ready: ipc.notifier(Wake::Cmd)?,
-            state_ready: ipc.listener(Wake::State)?,
-        };
-        let mut cmd = LowCmd::empty(session);
-        damping(&mut cmd, settings.damping_kd);
-        Ok(ExpertLoop {
+/// What the tick knows of its inputs' completeness.
+struct Completeness {
+    have_state: bool,
+    /// Lockstep: the simulator re-sent a state it already had an answer for.
+    resent: bool,
+    current: bool,
+    truth: Option<SimTruth>,
+}
+
+impl ExpertController {
+    fn new(settings: Settings) -> Self {
+        ExpertController {
             settings,
-            ports,
             expert: None,
             expert_dt: None,
             session: Session::default(),
-            state: LowState::empty(0),
-            state_seq: SeqTracker::new(),
-            fresh_state: false,
-            state_rx_ns: 0,
-            truth: None,
-            truth_seq: SeqTracker::new(),
-            operator: None,
-            operator_seq: SeqTracker::new(),
             missing: 0,
             latched: None,
-            cmd,
-            telemetry: Telemetry::empty(session),
-            prev_wake_ns: monotonic_ns(),
             stats: Stats::default(),
             started: Instant::now(),
-        })
-    }
-
-    fn run(&mut self, shutdown: &AtomicBool) -> Result<(), IpcError> {
-        gaitd_ipc::tighten_timer_slack();
-        self.started = Instant::now();
-        let start = monotonic_ns();
-        self.prev_wake_ns = start;
-        let duration = self.settings.duration_s;
-        if self.settings.lockstep {
-            while !shutdown.load(Ordering::Relaxed) && !self.lockstep_done() {
-                // Events can be missed across a peer restart, so poll the state too.
-                self.ports.state_ready.wait(Duration::from_millis(50))?;
-                if self.receive_state() {
-                    self.tick(monotonic_ns(), 0, 0)?;
-                }
-            }
-            self.shutdown_damping(None)
-        } else {
-            let period_ns = (1e9 / self.settings.rate_hz).round() as u64;
-            let end_ns = (duration > 0.0).then(|| start + (duration * 1e9) as u64);
-            let mut schedule = Schedule::starting_at(start + period_ns, period_ns);
-            while !shutdown.load(Ordering::Relaxed) && end_ns.is_none_or(|e| monotonic_ns() < e) {
-                let wake = schedule.wait();
-                self.stats.missed_deadlines += wake.skipped;
-                self.receive_state();
-                self.tick(wake.woke_ns, wake.deadline_ns, period_ns)?;
-            }
-            self.shutdown_damping(Some(&mut schedule))
         }
-    }
-
-    /// Lockstep: the simulated time answered reached `--duration`.
-    fn lockstep_done(&self) -> bool {
-        let d = self.settings.duration_s;
-        let dt = self.expert_dt.unwrap_or(self.settings.period_s());
-        d > 0.0 && self.stats.answered_s >= d - 0.5 * dt
-    }
-
-    /// Drains the state subscriber; true if a new valid state arrived.
-    fn receive_state(&mut self) -> bool {
-        let mut fresh = false;
-        loop {
-            match self.ports.state_sub.try_recv() {
-                Ok(Some(msg)) => match accept(&msg, &mut self.state_seq) {
-                    Ok(ev) => {
-                        if ev == SeqEvent::NewSession {
-                            self.new_session();
-                        }
-                        let t = msg.tick_time_s;
-                        let s = &mut self.session;
-                        s.first_time.get_or_insert(t);
-                        if let Some(last) = s.last_time {
-                            let dt = t - last;
-                            if dt > 0.0 && dt < 0.1 {
-                                s.measured_dt = Some(dt);
-                            }
-                        }
-                        s.last_time = Some(t);
-                        self.state = msg;
-                        fresh = true;
-                    }
-                    Err(r) => count(&mut self.stats.rejects_state, r.reason()),
-                },
-                Ok(None) => break,
-                // A broken connection is a missing state, handled as missing input.
-                Err(_) => break,
-            }
-        }
-        self.fresh_state = fresh;
-        if fresh {
-            self.state_rx_ns = monotonic_ns();
-        }
-        fresh
     }
 
     /// The simulator restarted: a new robot, a new expert (the ESTOP latch stays).
     fn new_session(&mut self) {
-        self.stats.peer_restarts += 1;
         if let Some(e) = self.expert.take() {
             self.stats.mpc_solves += e.mpc_solves;
             self.stats.mpc_failures += e.mpc_failures;
@@ -459,48 +359,45 @@ impl ExpertLoop {
         self.expert_dt = None;
         self.session = Session::default();
         self.stats.answered_s = 0.0;
-        self.truth = None;
         self.missing = 0;
         if self.latched != Some(Latch::Estop) {
             self.latched = None;
         }
     }
 
-    fn receive_truth(&mut self) {
-        while let Ok(Some(msg)) = self.ports.truth_sub.try_recv() {
-            match accept(&msg, &mut self.truth_seq) {
-                Ok(_) => self.truth = Some(msg),
-                Err(r) => count(&mut self.stats.rejects_truth, r.reason()),
+    /// Tracks the session's clock from a new state.
+    fn note_state(&mut self, t: f64) {
+        let s = &mut self.session;
+        s.first_time.get_or_insert(t);
+        if let Some(last) = s.last_time {
+            let dt = t - last;
+            if dt > 0.0 && dt < 0.1 {
+                s.measured_dt = Some(dt);
             }
         }
+        s.last_time = Some(t);
     }
 
-    fn receive_operator(&mut self) {
-        while let Ok(Some(msg)) = self.ports.operator_sub.try_recv() {
-            match accept(&msg, &mut self.operator_seq) {
-                Ok(_) => self.operator = Some(msg),
-                Err(r) => count(&mut self.stats.rejects_operator, r.reason()),
-            }
-        }
-        match self.operator.map(|o| o.mode) {
+    fn note_operator(&mut self, op: Option<&OperatorCmd>) {
+        match op.map(|o| o.mode) {
             Some(operator_mode::ESTOP) => self.latched = Some(Latch::Estop),
             Some(operator_mode::DAMP) if self.latched.is_none() => self.latched = Some(Latch::Damp),
             _ => {}
         }
     }
 
-    /// The truth that goes with the current state: same session, same time.
-    fn matching_truth(&self) -> Option<SimTruth> {
-        let t = self.truth?;
-        let same_session = t.header.session == self.state.header.session;
-        let lag = self.state.tick_time_s - t.sim_time_s;
+    /// The truth that goes with the state: same session, same time.
+    fn matching_truth(state: &LowState, truth: Option<&SimTruth>) -> Option<SimTruth> {
+        let t = *truth?;
+        let same_session = t.header.session == state.header.session;
+        let lag = state.tick_time_s - t.sim_time_s;
         (same_session && lag.abs() <= TRUTH_MAX_LAG_S).then_some(t)
     }
 
     /// The operator's request, or the command line's until there is one.
-    fn command(&self) -> Command {
+    fn command(&self, op: Option<&OperatorCmd>) -> Command {
         let default = self.settings.default_cmd;
-        let Some(o) = self.operator else {
+        let Some(o) = op else {
             return default;
         };
         let mut gait = default.gait;
@@ -524,7 +421,7 @@ impl ExpertLoop {
 
     /// The expert of this simulator session, started at its first complete inputs with the
     /// session's control period. None (and damping latched) if it cannot start.
-    fn expert_for_this_session(&mut self) -> Option<&mut Expert> {
+    fn expert_for_this_session(&mut self, state_time_s: f64) -> Option<&mut Expert> {
         if self.expert.is_none() {
             let dt = if self.settings.lockstep {
                 self.session.measured_dt.unwrap_or(self.settings.period_s())
@@ -534,8 +431,7 @@ impl ExpertLoop {
             match Expert::new(self.settings.expert.clone(), dt, self.settings.default_cmd.gait) {
                 Ok(e) => {
                     eprintln!(
-                        "gaitd-expert run: expert started at state time {:.4} s, dt {dt:.6} s",
-                        self.state.tick_time_s
+                        "gaitd-expert run: expert started at state time {state_time_s:.4} s, dt {dt:.6} s"
                     );
                     self.expert = Some(e);
                     self.expert_dt = Some(dt);
@@ -549,13 +445,19 @@ impl ExpertLoop {
         self.expert.as_mut()
     }
 
-    /// Steps the expert into `self.cmd`; returns the gait it executes and whether its MPC
-    /// failed this tick, or None if there is no expert.
-    fn step_expert(&mut self, truth: &SimTruth) -> Option<(Gait, bool)> {
-        let obs = Observation::from_messages(&self.state, truth);
-        let c = self.command();
+    /// Steps the expert into `cmd`; returns the gait it executes and whether its MPC failed
+    /// this tick, or None if there is no expert.
+    fn step_expert(
+        &mut self,
+        state: &LowState,
+        truth: &SimTruth,
+        op: Option<&OperatorCmd>,
+        cmd: &mut LowCmd,
+    ) -> Option<(Gait, bool)> {
+        let obs = Observation::from_messages(state, truth);
+        let c = self.command(op);
         let t0 = monotonic_ns();
-        let expert = self.expert_for_this_session()?;
+        let expert = self.expert_for_this_session(state.tick_time_s)?;
         let failures = expert.mpc_failures;
         let out = expert.step(&obs, &c);
         let failed = expert.mpc_failures > failures;
@@ -563,35 +465,30 @@ impl ExpertLoop {
         self.stats.step_ns_sum += ns;
         self.stats.step_ns_max = self.stats.step_ns_max.max(ns);
         self.stats.expert_steps += 1;
-        self.cmd.mode = out.cmd.mode;
-        self.cmd.q_des = out.cmd.q_des;
-        self.cmd.dq_des = out.cmd.dq_des;
-        self.cmd.kp = out.cmd.kp;
-        self.cmd.kd = out.cmd.kd;
-        self.cmd.tau_ff = out.cmd.tau_ff;
+        cmd.mode = out.cmd.mode;
+        cmd.q_des = out.cmd.q_des;
+        cmd.dq_des = out.cmd.dq_des;
+        cmd.kp = out.cmd.kp;
+        cmd.kd = out.cmd.kd;
+        cmd.tau_ff = out.cmd.tau_ff;
         Some((out.gait, failed))
     }
 
-    /// One control tick after the state was read. `deadline_ns`/`period_ns` are 0 in lockstep.
-    fn tick(&mut self, woke_ns: u64, deadline_ns: u64, period_ns: u64) -> Result<(), IpcError> {
-        self.receive_truth();
-        self.receive_operator();
-        let have_state = self.state_seq.last().is_some();
-        let truth = self.matching_truth();
-        // Lockstep: the simulator re-sent a state it already had an answer for.
-        let resent = self.fresh_state
-            && self
-                .session
-                .answered_time
-                .is_some_and(|t| t == self.state.tick_time_s)
-            && self.settings.lockstep;
+    /// Whether this tick has a current state and its truth, and the missing-input count.
+    fn completeness(&mut self, i: &Inputs) -> Completeness {
+        let have_state = i.state.is_some();
+        let truth = i.state.and_then(|s| Self::matching_truth(s, i.truth));
+        let resent = i.fresh
+            && self.settings.lockstep
+            && i.state
+                .is_some_and(|s| self.session.answered_time.is_some_and(|t| t == s.tick_time_s));
         // Lockstep answers each new state; real time uses the newest state while it was taken
         // within the last STATE_MAX_AGE_PERIODS ticks (the robot publishes faster than the expert
         // ticks, but both processes' wake-ups jitter).
         let current = if self.settings.lockstep {
-            self.fresh_state
+            i.fresh
         } else {
-            have_state && woke_ns.saturating_sub(self.state_rx_ns) <= STATE_MAX_AGE_PERIODS * period_ns
+            have_state && i.state_age_ns <= STATE_MAX_AGE_PERIODS * i.period_ns
         };
         let complete = have_state && current && truth.is_some();
         if have_state && !complete && !resent {
@@ -609,97 +506,74 @@ impl ExpertLoop {
                 self.latched = Some(Latch::InputsLost);
             }
         }
-        let action = if self.latched.is_some() || !have_state {
+        Completeness {
+            have_state,
+            resent,
+            current,
+            truth: if complete { truth } else { None },
+        }
+    }
+
+    fn action(&self, c: &Completeness) -> Action {
+        if self.latched.is_some() || !c.have_state {
             Action::Damp
-        } else if resent {
+        } else if c.resent {
             Action::Hold
-        } else if complete {
+        } else if c.truth.is_some() && c.current {
             Action::Step
         } else if self.missing < STALE_TICKS_TO_DAMP && self.expert.is_some() {
             Action::Hold
         } else {
             Action::Damp
-        };
+        }
+    }
 
-        let mut mpc_failed = false;
-        let mut gait = None;
-        match action {
-            Action::Step => match truth.and_then(|t| self.step_expert(&t)) {
-                Some((g, failed)) => {
-                    gait = Some(g);
-                    mpc_failed = failed;
+    /// Carries out the tick's action; the gait executed and whether the MPC failed.
+    fn act(
+        &mut self,
+        action: Action,
+        i: &Inputs,
+        c: &Completeness,
+        cmd: &mut LowCmd,
+    ) -> (Option<Gait>, bool) {
+        let kd = gaitd_host::DAMPING_KD;
+        match (action, i.state, c.truth) {
+            (Action::Step, Some(state), Some(truth)) => {
+                match self.step_expert(state, &truth, i.operator, cmd) {
+                    Some((g, failed)) => return (Some(g), failed),
+                    None => {
+                        self.stats.damping_ticks += 1;
+                        damping(cmd, kd);
+                    }
                 }
-                None => {
-                    self.stats.damping_ticks += 1;
-                    damping(&mut self.cmd, self.settings.damping_kd);
-                }
-            },
+            }
             // The last command again (the simulator holds it too).
-            Action::Hold => {
+            (Action::Hold, ..) => {
                 self.stats.hold_ticks += 1;
-                if resent {
+                if c.resent {
                     self.stats.resent_states += 1;
                 }
             }
-            Action::Damp => {
+            _ => {
                 if self.expert.is_none() && self.latched.is_none() {
                     self.stats.waiting_ticks += 1;
                 } else {
                     self.stats.damping_ticks += 1;
                 }
-                damping(&mut self.cmd, self.settings.damping_kd);
+                damping(cmd, kd);
             }
         }
-        enforce_limits(&mut self.cmd, self.settings.damping_kd);
-        self.cmd.state_seq = if have_state { self.state.header.seq } else { 0 };
-        self.ports.cmd_pub.publish(&mut self.cmd)?;
-        self.ports.cmd_ready.notify()?;
-        let sent_ns = self.cmd.header.stamp_ns;
-        if period_ns > 0 && sent_ns > deadline_ns + period_ns {
-            self.stats.missed_deadlines += 1;
-        }
-        if have_state && self.fresh_state {
-            let s = &mut self.session;
-            s.answered_time = Some(self.state.tick_time_s);
-            let dt = self.expert_dt.unwrap_or(self.settings.period_s());
-            self.stats.answered_s = self.state.tick_time_s - s.first_time.unwrap_or(0.0) + dt;
-        }
-        self.fresh_state = false;
-        self.publish_telemetry(woke_ns, deadline_ns, sent_ns, have_state, gait, mpc_failed);
-        self.stats.ticks += 1;
-        self.prev_wake_ns = woke_ns;
-        Ok(())
+        (None, false)
     }
 
-    fn publish_telemetry(
-        &mut self,
-        woke_ns: u64,
-        deadline_ns: u64,
-        sent_ns: u64,
-        have_state: bool,
+    fn fill_telemetry(
+        &self,
+        t: &mut Telemetry,
+        op: Option<&OperatorCmd>,
         gait: Option<Gait>,
         mpc_failed: bool,
     ) {
-        let st = &self.stats;
-        let t = &mut self.telemetry;
-        t.tick = st.ticks;
-        t.state_seq = self.cmd.state_seq;
-        TickTimes {
-            woke_ns,
-            deadline_ns,
-            prev_wake_ns: self.prev_wake_ns,
-            sent_ns,
-            state_stamp_ns: have_state.then_some(self.state.header.stamp_ns),
-        }
-        .fill(t);
-        t.missed_deadlines = st.missed_deadlines;
-        t.stale_state_ticks = st.missing_input_ticks;
-        for (i, r) in t.rejects.iter_mut().enumerate() {
-            *r = st.rejects_state[i]
-                .saturating_add(st.rejects_truth[i])
-                .saturating_add(st.rejects_operator[i]);
-        }
-        let walking = self.operator.is_none_or(|o| o.mode == operator_mode::WALK);
+        let walking = op.is_none_or(|o| o.mode == operator_mode::WALK);
         t.controller_state = match (self.latched, self.expert.is_some()) {
             (Some(Latch::Estop), _) => controller_state::ESTOP,
             (Some(_), _) => controller_state::DAMPING,
@@ -711,76 +585,96 @@ impl ExpertLoop {
             t.gait = g.theta.map(|x| x as f32);
             t.gait_freq_hz = g.freq_hz as f32;
         }
-        t.plan_fallback = mpc_failed as u32;
-        // Telemetry is best effort: a full or missing profiler never stops the loop.
-        let _ = self.ports.telemetry_pub.publish(t);
+        t.plan_fallback = if mpc_failed {
+            plan_fallback::SOLVER_FAILED
+        } else {
+            plan_fallback::NONE
+        };
     }
+}
 
-    /// Sends damping for a few ticks so the robot sits down softly, whatever happens next.
-    fn shutdown_damping(&mut self, mut schedule: Option<&mut Schedule>) -> Result<(), IpcError> {
-        let period = Duration::from_secs_f64(self.settings.period_s());
-        for _ in 0..self.settings.shutdown_damping_ticks {
-            match schedule.as_deref_mut() {
-                Some(s) => {
-                    s.wait();
-                }
-                None => std::thread::sleep(period),
-            }
-            damping(&mut self.cmd, self.settings.damping_kd);
-            self.cmd.state_seq = self.state.header.seq;
-            self.ports.cmd_pub.publish(&mut self.cmd)?;
-            self.ports.cmd_ready.notify()?;
+impl Controller for ExpertController {
+    fn step(&mut self, i: &Inputs, cmd: &mut LowCmd, t: &mut Telemetry) -> StepReport {
+        if i.new_session {
+            self.new_session();
         }
-        Ok(())
+        if let (true, Some(s)) = (i.fresh, i.state) {
+            self.note_state(s.tick_time_s);
+        }
+        self.note_operator(i.operator);
+        let c = self.completeness(i);
+        let action = self.action(&c);
+        let (gait, mpc_failed) = self.act(action, i, &c, cmd);
+        if let (true, Some(s)) = (i.fresh, i.state) {
+            let ses = &mut self.session;
+            ses.answered_time = Some(s.tick_time_s);
+            let dt = self.expert_dt.unwrap_or(self.settings.period_s());
+            self.stats.answered_s = s.tick_time_s - ses.first_time.unwrap_or(0.0) + dt;
+        }
+        self.fill_telemetry(t, i.operator, gait, mpc_failed);
+        StepReport {
+            plan_ns: None,
+            fallback: mpc_failed,
+        }
     }
 
-    fn summary(&self) -> String {
-        let st = &self.stats;
-        let (solves, failures) = self
-            .expert
-            .as_ref()
-            .map_or((0, 0), |e| (e.mpc_solves, e.mpc_failures));
-        let mut s = String::new();
-        let _ = writeln!(s, "gaitd-expert run summary");
-        let _ = writeln!(
-            s,
-            "  ticks {}  expert steps {}  hold {}  damping {} (+{} waiting)  over {:.2} s wall, {:.2} s \
-             simulated answered",
-            st.ticks,
-            st.expert_steps,
-            st.hold_ticks,
-            st.damping_ticks,
-            st.waiting_ticks,
-            self.started.elapsed().as_secs_f64(),
-            st.answered_s
-        );
-        let _ = writeln!(
-            s,
-            "  mpc solves {}  mpc failures {}  expert dt {}  step mean {:.0} µs max {:.0} µs",
-            st.mpc_solves + solves,
-            st.mpc_failures + failures,
-            self.expert_dt.map_or("-".to_string(), |d| format!("{d:.6} s")),
-            st.step_ns_sum as f64 * 1e-3 / st.expert_steps.max(1) as f64,
-            st.step_ns_max as f64 * 1e-3
-        );
-        let _ = writeln!(
-            s,
-            "  missing-input ticks {} (no current state {})  missed deadlines {}  peer restarts {}  re-sent \
-             states {}",
-            st.missing_input_ticks,
-            st.missing_state_ticks,
-            st.missed_deadlines,
-            st.peer_restarts,
-            st.resent_states
-        );
-        let _ = writeln!(
-            s,
-            "  rejected low_state: {}; sim_truth: {}; operator: {}",
-            RejectCounts(&st.rejects_state),
-            RejectCounts(&st.rejects_truth),
-            RejectCounts(&st.rejects_operator)
-        );
-        let _ = writeln!(s, "  damped for good: {}", self.latched.map_or("no", Latch::why));
-        s
+    /// Lockstep: the simulated time answered reached `--duration`.
+    fn finished(&self) -> bool {
+        let d = self.settings.duration_s;
+        let dt = self.expert_dt.unwrap_or(self.settings.period_s());
+        self.settings.lockstep && d > 0.0 && self.stats.answered_s >= d - 0.5 * dt
     }
+}
+
+fn summary(host: &Host<ExpertController>) -> String {
+    let x = host.controller();
+    let st = &x.stats;
+    let hs = host.stats();
+    let rx = host.received();
+    let (solves, failures) = x
+        .expert
+        .as_ref()
+        .map_or((0, 0), |e| (e.mpc_solves, e.mpc_failures));
+    let mut s = String::new();
+    let _ = writeln!(s, "gaitd-expert run summary");
+    let _ = writeln!(
+        s,
+        "  ticks {}  expert steps {}  hold {}  damping {} (+{} waiting)  over {:.2} s wall, {:.2} s \
+         simulated answered",
+        hs.ticks,
+        st.expert_steps,
+        st.hold_ticks,
+        st.damping_ticks,
+        st.waiting_ticks,
+        x.started.elapsed().as_secs_f64(),
+        st.answered_s
+    );
+    let _ = writeln!(
+        s,
+        "  mpc solves {}  mpc failures {}  expert dt {}  step mean {:.0} µs max {:.0} µs",
+        st.mpc_solves + solves,
+        st.mpc_failures + failures,
+        x.expert_dt.map_or("-".to_string(), |d| format!("{d:.6} s")),
+        st.step_ns_sum as f64 * 1e-3 / st.expert_steps.max(1) as f64,
+        st.step_ns_max as f64 * 1e-3
+    );
+    let _ = writeln!(
+        s,
+        "  missing-input ticks {} (no current state {})  missed deadlines {}  peer restarts {}  re-sent \
+         states {}",
+        st.missing_input_ticks,
+        st.missing_state_ticks,
+        hs.missed_deadlines,
+        hs.peer_restarts,
+        st.resent_states
+    );
+    let _ = writeln!(
+        s,
+        "  rejected low_state: {}; sim_truth: {}; operator: {}",
+        RejectCounts(&rx.state.rejects),
+        RejectCounts(&rx.truth.rejects),
+        RejectCounts(&rx.operator.rejects)
+    );
+    let _ = writeln!(s, "  damped for good: {}", x.latched.map_or("no", Latch::why));
+    s
 }

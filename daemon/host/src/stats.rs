@@ -23,8 +23,9 @@ pub struct LoopStats {
     pub plan: Histogram<u64>,
     /// Ticks whose plan fell back to the warm-start action (deadline or invalid returns).
     pub plan_fallbacks: u64,
-    /// Heap allocations and frees inside the loop (counted by `alloc_count`).
+    /// Heap allocations inside the loop (counted by `gaitd_rt::alloc`), as in telemetry.
     pub loop_allocations: u64,
+    /// Heap frees inside the loop.
     pub loop_frees: u64,
     /// Ticks run while allocations were counted.
     pub counted_ticks: u64,

@@ -6,6 +6,7 @@
 //! The loop's only contact with this crate is [`Heartbeat`]: relaxed atomic stores, no lock,
 //! no allocation, no system call.
 
+pub mod files;
 pub mod heartbeat;
 pub mod instance;
 pub mod realtime;

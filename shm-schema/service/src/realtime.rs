@@ -161,9 +161,10 @@ fn lock_memory() -> Result<String, String> {
         rlim_cur: 0,
         rlim_max: 0,
     };
-    // SAFETY: getrlimit writes into the struct we own.
+    // SAFETY: getrlimit only writes one `rlimit` through the pointer, which is a live local;
+    // on failure it writes nothing and `lim` keeps its zeros.
     unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut lim) };
-    // SAFETY: geteuid has no preconditions.
+    // SAFETY: geteuid takes no arguments, touches no memory of ours and cannot fail.
     let privileged = unsafe { libc::geteuid() } == 0;
     let unlimited = lim.rlim_cur == libc::RLIM_INFINITY;
     // With a finite limit, locking future mappings too could make a later mmap fail: lock
@@ -173,7 +174,8 @@ fn lock_memory() -> Result<String, String> {
     } else {
         libc::MCL_CURRENT
     };
-    // SAFETY: mlockall takes flags only.
+    // SAFETY: mlockall takes only flags (valid MCL_* bits) and no pointers; it changes how
+    // the process's pages are kept, not their contents.
     if unsafe { libc::mlockall(flags) } != 0 {
         let (code, text) = errno_text();
         let fix = if code == libc::ENOMEM || code == libc::EPERM {
@@ -204,7 +206,8 @@ fn set_scheduler(s: Scheduler, priority: i32) -> Result<String, String> {
     let param = libc::sched_param {
         sched_priority: priority,
     };
-    // SAFETY: pid 0 is the calling thread; param is a valid struct.
+    // SAFETY: pid 0 is the calling thread; the kernel only reads the `sched_param`, a live
+    // local, for the duration of the call.
     if unsafe { libc::sched_setscheduler(0, policy, &param) } != 0 {
         let (code, text) = errno_text();
         let fix = if code == libc::EPERM {
@@ -220,12 +223,16 @@ fn set_scheduler(s: Scheduler, priority: i32) -> Result<String, String> {
 }
 
 fn allowed_cpus() -> Vec<usize> {
-    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity fills it.
+    // SAFETY: `cpu_set_t` is a plain bit array, for which all zeros is valid (the empty set).
     let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: pid 0 is the calling thread; the kernel writes at most the size passed, which is
+    // exactly the size of `set`, a live local.
     if unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) } != 0 {
         return Vec::new();
     }
     (0..libc::CPU_SETSIZE as usize)
+        // SAFETY: CPU_ISSET only reads bit `c` of `set`, and `c` < CPU_SETSIZE, the number of
+        // bits in a `cpu_set_t`.
         .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
         .collect()
 }
@@ -237,9 +244,13 @@ fn pin_to(cpu: usize) -> Result<String, String> {
             "CPU {cpu} is not available to this process (allowed: {allowed:?})"
         ));
     }
-    // SAFETY: as above; CPU_SET writes a bit inside the set we own (cpu < CPU_SETSIZE).
+    // SAFETY: `cpu_set_t` is a plain bit array, for which all zeros is valid (the empty set).
     let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: CPU_SET writes only bit `cpu` of `set`, and `cpu` < CPU_SETSIZE (it is one of
+    // `allowed`, which holds only indices below CPU_SETSIZE).
     unsafe { libc::CPU_SET(cpu, &mut set) };
+    // SAFETY: pid 0 is the calling thread; the kernel reads exactly `size_of::<cpu_set_t>()`
+    // bytes from `set`, a live local.
     if unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) } != 0 {
         return Err(errno_text().1);
     }
@@ -260,7 +271,8 @@ fn prefault_stack() {
 /// systemd started under SCHED_FIFO must not compete with the control loop.
 pub fn demote_current_thread() {
     let param = libc::sched_param { sched_priority: 0 };
-    // SAFETY: pid 0 is the calling thread; lowering the policy is always permitted.
+    // SAFETY: pid 0 is the calling thread; the kernel only reads the `sched_param`, a live
+    // local (SCHED_OTHER needs priority 0). Lowering the policy is always permitted.
     unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
 }
 
@@ -270,9 +282,11 @@ mod tests {
 
     /// The calling thread's policy and priority.
     pub fn current_policy() -> (i32, i32) {
-        // SAFETY: pid 0 is the calling thread; param is written by the call.
+        // SAFETY: pid 0 is the calling thread; sched_getscheduler takes no pointers.
         let policy = unsafe { libc::sched_getscheduler(0) };
         let mut param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: pid 0 is the calling thread; the kernel writes one `sched_param` into
+        // `param`, a live local.
         unsafe { libc::sched_getparam(0, &mut param) };
         (policy, param.sched_priority)
     }

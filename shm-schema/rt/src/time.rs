@@ -1,38 +1,48 @@
-//! Absolute-deadline periodic timer on CLOCK_MONOTONIC: sleeping to an absolute time means a
-//! late wake-up does not push every later tick back (no drift).
+//! The clock (CLOCK_MONOTONIC, the time base of every header stamp) and the absolute-deadline
+//! periodic schedule: sleeping to an absolute time means a late wake-up does not push every
+//! later tick back (no drift).
 
-pub use gaitd_ipc::{monotonic_ns, sleep_until};
+/// Monotonic clock in nanoseconds (CLOCK_MONOTONIC).
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime only writes into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Asks the kernel to wake this thread within 1 µs of its timers instead of the default
+/// 50 µs slack: periodic loops call it once at start-up.
+pub fn tighten_timer_slack() {
+    // SAFETY: PR_SET_TIMERSLACK takes a plain integer and affects only the calling thread.
+    unsafe {
+        libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0);
+    }
+}
+
+/// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute, so late wake-ups do not drift);
+/// returns early only if a signal interrupts, so callers can check their shutdown flag.
+pub fn sleep_until(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: plain syscall with a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
+    unsafe {
+        libc::clock_nanosleep(
+            libc::CLOCK_MONOTONIC,
+            libc::TIMER_ABSTIME,
+            &ts,
+            std::ptr::null_mut(),
+        );
+    }
+}
 
 /// `later − earlier` in ns, saturated into i64 (never overflows, whatever the inputs).
 pub fn delta_ns(later: u64, earlier: u64) -> i64 {
     (later as i128 - earlier as i128).clamp(i64::MIN as i128, i64::MAX as i128) as i64
-}
-
-/// Times of one tick, for its telemetry (all CLOCK_MONOTONIC ns; 0 where there is none).
-#[derive(Debug, Clone, Copy, Default)]
-pub struct TickTimes {
-    pub woke_ns: u64,
-    /// 0 in lockstep (no deadline).
-    pub deadline_ns: u64,
-    pub prev_wake_ns: u64,
-    pub sent_ns: u64,
-    /// The publish stamp of the state the command answers, if there was one.
-    pub state_stamp_ns: Option<u64>,
-}
-
-impl TickTimes {
-    /// Fills the timing fields of `t`. The state stamp comes from the peer: any value is safe.
-    pub fn fill(&self, t: &mut gaitd_schema::Telemetry) {
-        t.deadline_ns = self.deadline_ns;
-        t.wake_latency_ns = if self.deadline_ns > 0 {
-            delta_ns(self.woke_ns, self.deadline_ns)
-        } else {
-            0
-        };
-        t.period_ns = delta_ns(self.woke_ns, self.prev_wake_ns);
-        t.compute_ns = delta_ns(self.sent_ns, self.woke_ns);
-        t.state_to_cmd_ns = self.state_stamp_ns.map_or(0, |s| delta_ns(self.sent_ns, s));
-    }
 }
 
 /// The periodic schedule: deadline k = start + k·period.

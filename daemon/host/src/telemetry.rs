@@ -128,7 +128,7 @@ impl TelemetrySink {
     /// wakes the publisher thread. Never blocks and never allocates; a full queue drops the
     /// message and counts it.
     pub fn push(&mut self, t: &mut Telemetry) {
-        t.header.stamp_ns = gaitd_ipc::monotonic_ns();
+        t.header.stamp_ns = gaitd_rt::monotonic_ns();
         t.telemetry_dropped = self.dropped;
         if self.producer.enqueue(*t).is_err() {
             self.dropped = self.dropped.saturating_add(1);

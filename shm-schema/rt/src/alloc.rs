@@ -1,7 +1,8 @@
-//! A counting global allocator: it forwards to the system allocator and, on threads that
-//! armed it, counts every allocation and free. The daemon's loop arms it after start-up, so
+//! The counting global allocator: it forwards to the system allocator and, on threads that
+//! armed it, counts every allocation and free. The control loop arms it after start-up, so
 //! the count it reports (summary and telemetry) is the number of heap operations inside the
 //! loop: zero is the contract, and the end-to-end tests assert it against the real processes.
+//! The no-allocation tests of the planner, the simulator and the IPC layer install it too.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
