@@ -1,5 +1,6 @@
 //! The bounded, validated receive: every sample passes `validate::accept`; a rejected one is
-//! counted by reason and topic, never used; a publisher that floods cannot stretch the tick.
+//! counted by reason and topic, never used; a publisher that floods can neither stretch the
+//! tick nor crowd out the others.
 
 use gaitd_ipc::Subscriber;
 use gaitd_schema::validate::{accept, SeqEvent};
@@ -7,9 +8,10 @@ use gaitd_schema::{
     LowState, Message, OperatorCmd, RejectReason, SeqTracker, SimTruth, Validate, NUM_REJECT_REASONS,
 };
 
-/// Samples read per topic and tick: each of the up to 4 publishers has a queue of 1, so 16
-/// leaves room for them refilling while read.
-pub const MAX_READS_PER_TICK: usize = 16;
+/// Samples read per topic and tick: each of the up to 4 publishers has a queue of 1 and gives
+/// at most 2 samples to one drain ([`Subscriber::drain`]), so 16 leaves room to spare while
+/// bounding the tick.
+pub const MAX_READS_PER_TICK: usize = gaitd_ipc::MAX_DRAIN;
 
 /// Per-reason reject counts of one topic.
 pub type Rejects = [u32; NUM_REJECT_REASONS];
@@ -120,25 +122,19 @@ impl Received {
     /// refused (a second publisher cannot take over a live robot); true if a new state came.
     pub fn drain_state(&mut self, sub: &Subscriber<LowState>, now_ns: u64, current_live: bool) -> bool {
         let mut d = Drained::default();
-        self.state.seq.set_current_live(current_live);
-        for _ in 0..MAX_READS_PER_TICK {
-            match sub.try_recv() {
-                Ok(Some(msg)) => {
-                    if let Some(ev) = self.state.offer(msg) {
-                        if ev == SeqEvent::NewSession {
-                            self.peer_restarts += 1;
-                            d.new_session = true;
-                        }
-                        d.fresh = true;
-                        // The session just heard is live: one drain never flips back and forth.
-                        self.state.seq.set_current_live(true);
-                    }
+        let (state, restarts) = (&mut self.state, &mut self.peer_restarts);
+        state.seq.set_current_live(current_live);
+        sub.drain(MAX_READS_PER_TICK, |msg| {
+            if let Some(ev) = state.offer(msg) {
+                if ev == SeqEvent::NewSession {
+                    *restarts += 1;
+                    d.new_session = true;
                 }
-                Ok(None) => break,
-                // A broken connection is a missing state, handled by the stale counter.
-                Err(_) => break,
+                d.fresh = true;
+                // The session just heard is live: one drain never flips back and forth.
+                state.seq.set_current_live(true);
             }
-        }
+        });
         if d.fresh {
             self.stale_ticks = 0;
             self.state_rx_ns = now_ns;
@@ -151,22 +147,16 @@ impl Received {
 
     /// Drains the operator topic: its newest valid command is all that matters.
     pub fn drain_operator(&mut self, sub: &Subscriber<OperatorCmd>) {
-        for _ in 0..MAX_READS_PER_TICK {
-            let Ok(Some(msg)) = sub.try_recv() else {
-                break;
-            };
+        sub.drain(MAX_READS_PER_TICK, |msg| {
             self.operator.offer(msg);
-        }
+        });
     }
 
     /// Drains the truth topic (hosts that subscribe to it).
     pub fn drain_truth(&mut self, sub: &Subscriber<SimTruth>) {
-        for _ in 0..MAX_READS_PER_TICK {
-            let Ok(Some(msg)) = sub.try_recv() else {
-                break;
-            };
+        sub.drain(MAX_READS_PER_TICK, |msg| {
             self.truth.offer(msg);
-        }
+        });
     }
 }
 

@@ -385,6 +385,9 @@ pub struct Subscriber<M: Message + ZeroCopySend + fmt::Debug> {
     port: iceoryx2::port::subscriber::Subscriber<RtService, M, ()>,
 }
 
+/// The most samples one [`Subscriber::drain`] reads.
+pub const MAX_DRAIN: usize = 16;
+
 impl<M: Message + ZeroCopySend + fmt::Debug> Subscriber<M> {
     /// The next queued message, copied out of shared memory, or None.
     pub fn try_recv(&self) -> Result<Option<M>, IpcError> {
@@ -393,6 +396,25 @@ impl<M: Message + ZeroCopySend + fmt::Debug> Subscriber<M> {
             .receive()
             .map_err(iceoryx("receiving on", "subscriber"))?;
         Ok(sample.map(|s| *s))
+    }
+
+    /// Reads up to `max` (at most [`MAX_DRAIN`]) queued messages, each copied out and given to
+    /// `f`, and returns how many. iceoryx2 serves a subscriber's publishers in a fixed order,
+    /// so a publisher that refills its queue as fast as it is read would be read every time;
+    /// holding each sample until the drain ends counts it against its publisher's borrow
+    /// limit (2 per publisher), after which that publisher is passed over and the others are
+    /// read. A receive error ends the drain. Allocates nothing.
+    pub fn drain(&self, max: usize, mut f: impl FnMut(M)) -> usize {
+        let mut held: heapless::Vec<_, MAX_DRAIN> = heapless::Vec::new();
+        while held.len() < max.min(MAX_DRAIN) {
+            let Ok(Some(sample)) = self.port.receive() else {
+                break;
+            };
+            f(*sample);
+            // Cannot fail: the loop stops at the capacity.
+            let _ = held.push(sample);
+        }
+        held.len()
     }
 }
 
@@ -442,6 +464,37 @@ mod tests {
 
     fn prefix(test: &str) -> String {
         format!("gaitd-test-{}-{test}", std::process::id())
+    }
+
+    /// A publisher that refills its queue while it is being read takes at most its borrow
+    /// limit of one drain: the other publisher's message is read too, whichever of the two
+    /// iceoryx2 serves first.
+    #[test]
+    fn a_flooding_publisher_cannot_crowd_out_another() {
+        for flood_first in [true, false] {
+            let ipc = Ipc::new(&prefix(&format!("drain-{flood_first}")), "t").unwrap();
+            let sub = ipc.subscriber::<LowState>().unwrap();
+            let (mut flood, mut other) = if flood_first {
+                let f = ipc.publisher::<LowState>(1).unwrap();
+                (f, ipc.publisher::<LowState>(2).unwrap())
+            } else {
+                let o = ipc.publisher::<LowState>(2).unwrap();
+                (ipc.publisher::<LowState>(1).unwrap(), o)
+            };
+            let mut m = LowState::empty(0);
+            flood.publish(&mut m).unwrap();
+            other.publish(&mut m).unwrap();
+            let mut sessions = Vec::new();
+            let n = sub.drain(MAX_DRAIN, |got| {
+                sessions.push(got.header.session);
+                if got.header.session == 1 {
+                    flood.publish(&mut LowState::empty(0)).unwrap();
+                }
+            });
+            assert_eq!(n, sessions.len());
+            assert!(sessions.contains(&2), "flood first {flood_first}: {sessions:?}");
+            assert!(sessions.iter().filter(|&&s| s == 1).count() <= 2, "{sessions:?}");
+        }
     }
 
     #[test]

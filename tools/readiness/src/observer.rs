@@ -9,6 +9,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use anyhow::{anyhow, Context, Result};
+use gaitd_host::SESSION_TAKEOVER_NS;
 use gaitd_ipc::Ipc;
 use gaitd_schema::{LowCmd, LowState, Telemetry, Validate};
 
@@ -122,7 +123,8 @@ pub struct StateSession {
 }
 
 /// The simulator's valid states by sequence number. A copy of an old state (a replay sent
-/// by the suite) or of the newest one is not recorded again.
+/// by the suite) or of the newest one is not recorded again, and, as in the daemon, a state
+/// of another session is followed only once the current session has gone stale.
 pub struct StateBook {
     ring: Vec<Option<LowState>>,
     pub sessions: Vec<StateSession>,
@@ -130,6 +132,8 @@ pub struct StateBook {
     pub invalid: u64,
     /// Valid states that did not move the sequence forward (replays, repeats).
     pub not_forward: u64,
+    /// Valid states of another session while the current one was live (a second publisher).
+    pub foreign: u64,
 }
 
 impl Default for StateBook {
@@ -139,6 +143,7 @@ impl Default for StateBook {
             sessions: Vec::new(),
             invalid: 0,
             not_forward: 0,
+            foreign: 0,
         }
     }
 }
@@ -160,6 +165,12 @@ impl StateBook {
                 cur.last_seq = h.seq;
                 cur.last_stamp_ns = h.stamp_ns;
                 cur.count += 1;
+            }
+            // The daemon's rule: another session takes over only once the current one has
+            // been silent for the takeover time (by the publishers' shared monotonic clock).
+            Some(cur) if h.stamp_ns.saturating_sub(cur.last_stamp_ns) < SESSION_TAKEOVER_NS => {
+                self.foreign += 1;
+                return false;
             }
             _ => {
                 if self.sessions.iter().any(|x| x.session == h.session) {
@@ -551,8 +562,16 @@ mod tests {
         assert_eq!((b.invalid, b.not_forward), (1, 2));
         assert_eq!(b.latest().unwrap().header.seq, 6);
         assert!(b.get(5).is_some() && b.get(7).is_none());
-        // A restarted simulator: new session, numbers from 1; the old ones are not found.
-        assert!(b.insert(&state(2, 1)));
+        // A second publisher while the simulator is live is not followed.
+        let mut other = state(3, 1);
+        other.header.stamp_ns = 6000 + SESSION_TAKEOVER_NS - 1;
+        assert!(!b.insert(&other));
+        assert_eq!((b.foreign, b.latest().unwrap().header.session), (1, 1));
+        // A restarted simulator: new session, numbers from 1, after the takeover time; the
+        // old ones are not found.
+        let mut restarted = state(2, 1);
+        restarted.header.stamp_ns = 6000 + SESSION_TAKEOVER_NS;
+        assert!(b.insert(&restarted));
         assert!(b.get(5).is_none());
         assert_eq!(b.get(1).unwrap().header.session, 2);
         assert!(!b.insert(&state(1, 8)), "the old session is over");

@@ -178,14 +178,16 @@ impl Bridge {
         Ok(())
     }
 
-    /// Takes every queued command; returns the newest valid one's state_seq. `controller_live`:
+    /// Takes the queued commands (a bounded, fair drain); returns the newest valid one's state_seq. `controller_live`:
     /// the current controller was heard recently (see the module docs), so a command of another
     /// session is rejected.
     fn receive_commands(&mut self, controller_live: bool) -> Option<u64> {
         self.cmd_seq.set_current_live(controller_live);
         let mut newest = None;
-        while let Ok(Some(msg)) = self.ports.cmd_sub.try_recv() {
-            match accept(&msg, &mut self.cmd_seq) {
+        let (seq, summary, cmd) = (&mut self.cmd_seq, &mut self.summary, &mut self.cmd);
+        self.ports
+            .cmd_sub
+            .drain(gaitd_ipc::MAX_DRAIN, |msg| match accept(&msg, seq) {
                 Ok(event) => {
                     if event == SeqEvent::NewSession {
                         tracing::info!(
@@ -193,15 +195,14 @@ impl Bridge {
                             msg.header.session
                         );
                     }
-                    self.summary.commands += 1;
-                    self.cmd = msg;
+                    summary.commands += 1;
+                    *cmd = msg;
                     newest = Some(msg.state_seq);
                     // Just heard: the rest of this batch may not take over.
-                    self.cmd_seq.set_current_live(true);
+                    seq.set_current_live(true);
                 }
-                Err(r) => self.summary.rejects[r.reason() as usize] += 1,
-            }
-        }
+                Err(r) => summary.rejects[r.reason() as usize] += 1,
+            });
         newest
     }
 

@@ -24,6 +24,8 @@ use crate::suite::{Suite, STAND_BOUND};
 /// How long one message may take to show up in the counters.
 const COUNT_TIMEOUT: Duration = Duration::from_millis(500);
 const FLOOD: Duration = Duration::from_secs(1);
+/// The most samples one publisher gives one drain of the daemon (iceoryx2's borrow limit).
+const FLOOD_SHARE: f64 = 2.0;
 
 type Rejects = [u32; NUM_REJECT_REASONS];
 
@@ -421,13 +423,16 @@ fn flood(s: &mut Suite, r: &mut CheckResult, fails: &mut Vec<String>) -> Result<
     r.measure("flood: bad states sent", sent as f64, "");
     r.measure("flood: counted by the daemon", counted as f64, "");
     if let Some(st) = &st {
-        // The queue is 1-deep, but the daemon drains it until empty and a fast flood refills
-        // it during the drain: more than one per tick means the drain is not bounded.
-        r.measure(
-            "flood: counted per tick",
-            counted as f64 / st.ticks.max(1) as f64,
-            "",
-        );
+        // The queue is 1-deep, but a fast flood refills it while the daemon reads: a fair,
+        // bounded drain takes at most a publisher's borrow limit (2) from it per tick, so the
+        // simulator's state is read too.
+        let per_tick = counted as f64 / st.ticks.max(1) as f64;
+        r.measure("flood: counted per tick", per_tick, "");
+        if per_tick > FLOOD_SHARE {
+            fails.push(format!(
+                "flood: {per_tick:.2} counted per tick (at most {FLOOD_SHARE} from one publisher)"
+            ));
+        }
     }
     r.measure("flood: send rate", sent as f64 / ((t1 - t0) as f64 * 1e-9), "1/s");
     if counted == 0 || counted > sent {
