@@ -195,12 +195,7 @@ impl Learned {
             self.model.push_observation(&mut self.ws, &mut o);
             let out = self.model.plan(
                 &mut self.ws,
-                &PlanInput {
-                    obs: &o,
-                    clock_phase: (i as f32 * 0.013).fract(),
-                    gait_prev: gait,
-                    deadline_ns: 0,
-                },
+                &PlanInput::untimed(&o, (i as f32 * 0.013).fract(), gait),
             );
             gait = out.gait;
         }

@@ -32,15 +32,7 @@ fn main() {
         let mut t: Vec<u64> = Vec::new();
         for i in 0..3000 {
             model.push_observation(&mut ws, &mut o);
-            let out = model.plan(
-                &mut ws,
-                &PlanInput {
-                    obs: &o,
-                    clock_phase: 0.0,
-                    gait_prev: [0.5, 0.0, 0.0],
-                    deadline_ns: 0,
-                },
-            );
+            let out = model.plan(&mut ws, &PlanInput::untimed(&o, 0.0, [0.5, 0.0, 0.0]));
             if i >= 50 {
                 t.push(out.timings.total_ns);
             }

@@ -23,15 +23,7 @@ fn main() {
             let t = gaitd_rt::monotonic_ns();
             m.push_observation(&mut ws, &mut o);
             let pushed = gaitd_rt::monotonic_ns() - t;
-            let out = m.plan(
-                &mut ws,
-                &PlanInput {
-                    obs: &o,
-                    clock_phase: (i as f32 * 0.013).fract(),
-                    gait_prev: gait,
-                    deadline_ns: 0,
-                },
-            );
+            let out = m.plan(&mut ws, &PlanInput::untimed(&o, (i as f32 * 0.013).fract(), gait));
             gait = out.gait;
             if i >= 50 {
                 let tm = out.timings;

@@ -359,12 +359,7 @@ impl<'a> Lane<'a> {
         self.model.push_observation(&mut self.ws, &mut frame);
         let out = self.model.plan(
             &mut self.ws,
-            &PlanInput {
-                obs: &frame,
-                clock_phase: (self.planned as f32 * 0.013).fract(),
-                gait_prev: self.gait,
-                deadline_ns: 0,
-            },
+            &PlanInput::untimed(&frame, (self.planned as f32 * 0.013).fract(), self.gait),
         );
         let took = (pace.now)().saturating_sub(t0);
         self.gait = out.gait;

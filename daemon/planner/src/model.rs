@@ -109,6 +109,18 @@ pub struct PlanInput<'a> {
     pub deadline_ns: u64,
 }
 
+impl<'a> PlanInput<'a> {
+    /// A plan without a deadline (lockstep, warm-up, benchmarks).
+    pub fn untimed(obs: &'a [f32; O], clock_phase: f32, gait_prev: [f32; G]) -> Self {
+        PlanInput {
+            obs,
+            clock_phase,
+            gait_prev,
+            deadline_ns: 0,
+        }
+    }
+}
+
 /// The packed networks: shared by models that differ only in their budget.
 struct Networks {
     /// The cloned policy's first layer factored by frame: a history is 30 frames, and W₁·x is the
@@ -1465,12 +1477,7 @@ mod tests {
             history.extend_from_slice(&f);
         }
         let history = &history[history.len() - L * O..];
-        let input = PlanInput {
-            obs: &o,
-            clock_phase: 0.3,
-            gait_prev: [0.5, 0.0, 0.0],
-            deadline_ns: 0,
-        };
+        let input = PlanInput::untimed(&o, 0.3, [0.5, 0.0, 0.0]);
         model.plan(&mut ws, &input);
         let (h, m, p) = (5, 8, 3);
         let mut x = vec![0.0; L * O];

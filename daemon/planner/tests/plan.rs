@@ -26,12 +26,7 @@ fn small() -> PlannerConfig {
 }
 
 fn input(o: &[f32; OBS_DIM]) -> PlanInput<'_> {
-    PlanInput {
-        obs: o,
-        clock_phase: 0.25,
-        gait_prev: [0.5, 0.0, 0.0],
-        deadline_ns: 0,
-    }
+    PlanInput::untimed(o, 0.25, [0.5, 0.0, 0.0])
 }
 
 fn run(model: &Model, ticks: usize) -> Vec<([f32; ACTION_DIM], [f32; 3])> {

@@ -63,15 +63,7 @@ pub fn time_plans(dreamer: &Dreamer, cfg: PlannerConfig, n: usize) -> Result<Pla
     ];
     for i in 0..n + 5 {
         model.push_observation(&mut ws, &mut o);
-        let out = model.plan(
-            &mut ws,
-            &PlanInput {
-                obs: &o,
-                clock_phase: (i as f32 * 0.01).fract(),
-                gait_prev: gait,
-                deadline_ns: 0,
-            },
-        );
+        let out = model.plan(&mut ws, &PlanInput::untimed(&o, (i as f32 * 0.01).fract(), gait));
         gait = out.gait;
         for v in out.action.iter().chain(&out.gait) {
             for b in v.to_bits().to_le_bytes() {
