@@ -22,6 +22,8 @@ pub struct Gaitd {
     learned: Option<Learned>,
     /// The operator command in force before the first one arrives.
     no_operator: OperatorCmd,
+    /// A walk request can be served: a learned controller in a walking mode (fixed at start-up).
+    can_walk: bool,
 }
 
 impl Gaitd {
@@ -29,11 +31,13 @@ impl Gaitd {
     pub fn new(cfg: Config, learned: Option<Learned>) -> Gaitd {
         let mut no_operator = OperatorCmd::empty(0);
         no_operator.mode = operator_mode::STAND;
+        let can_walk = learned.is_some() && matches!(cfg.mode, Mode::Mppi | Mode::Policy);
         Gaitd {
             stand: StandController::new(&cfg),
             cfg,
             learned,
             no_operator,
+            can_walk,
         }
     }
 
@@ -127,7 +131,7 @@ impl Controller for Gaitd {
             state: i.state,
             stale_ticks: i.stale_ticks,
             operator_mode: op.mode,
-            can_walk: self.learned.is_some() && matches!(self.cfg.mode, Mode::Mppi | Mode::Policy),
+            can_walk: self.can_walk,
         };
         self.stand.tick(&input, cmd);
         let healthy = i.state.is_some()
