@@ -27,23 +27,39 @@ pub fn reward(e: &Episode, t: usize) -> [f32; TERMS] {
 /// Mean and std of each column of `rows`; a std below `floor` becomes 1 (a constant slot
 /// then passes through unscaled instead of blowing up small deviations).
 pub fn moments<const N: usize>(rows: impl Iterator<Item = [f32; N]>, floor: f64) -> ([f32; N], [f32; N]) {
-    let (mut s, mut s2, mut n) = ([0f64; N], [0f64; N], 0f64);
+    let (mean, std) = column_moments(rows, N, floor);
+    (std::array::from_fn(|i| mean[i]), std::array::from_fn(|i| std[i]))
+}
+
+/// [`moments`] of rows `width` wide whose width is known only at run time.
+pub fn column_moments<R: AsRef<[f32]>>(
+    rows: impl Iterator<Item = R>,
+    width: usize,
+    floor: f64,
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut s, mut s2, mut n) = (vec![0f64; width], vec![0f64; width], 0f64);
     for r in rows {
-        for i in 0..N {
-            s[i] += r[i] as f64;
-            s2[i] += (r[i] as f64).powi(2);
+        for (i, &v) in r.as_ref().iter().take(width).enumerate() {
+            s[i] += v as f64;
+            s2[i] += (v as f64).powi(2);
         }
         n += 1.0;
     }
     let n = n.max(1.0);
-    let mut mean = [0f32; N];
-    let mut std = [1f32; N];
-    for i in 0..N {
-        let m = s[i] / n;
-        let sd = (s2[i] / n - m * m).max(0.0).sqrt();
-        mean[i] = m as f32;
-        std[i] = if sd < floor { 1.0 } else { sd as f32 };
-    }
+    let mean = s.iter().map(|&x| (x / n) as f32).collect();
+    let std = s
+        .iter()
+        .zip(&s2)
+        .map(|(&x, &x2)| {
+            let m = x / n;
+            let sd = (x2 / n - m * m).max(0.0).sqrt();
+            if sd < floor {
+                1.0
+            } else {
+                sd as f32
+            }
+        })
+        .collect();
     (mean, std)
 }
 
@@ -134,6 +150,17 @@ pub fn obs_moments(episodes: &[&Episode]) -> ([f32; OBS_DIM], [f32; OBS_DIM]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn moments_of_rows_known_at_run_time_match_the_fixed_width_ones() {
+        let rows = [[1.0f32, 5.0, 2.0], [3.0, 5.0, 4.0], [5.0, 5.0, 9.0]];
+        let (m, s) = moments(rows.iter().copied(), 1e-6);
+        let (mv, sv) = column_moments(rows.iter().map(|r| r.to_vec()), 3, 1e-6);
+        assert_eq!((m.to_vec(), s.to_vec()), (mv, sv));
+        assert_eq!(m, [3.0, 5.0, 5.0]);
+        // The constant column's std is below the floor: 1, not 0.
+        assert!((s[0] - (8.0f32 / 3.0).sqrt()).abs() < 1e-6 && s[1] == 1.0);
+    }
 
     fn episode(n: usize, fell: bool) -> Episode {
         let mut e = Episode {
