@@ -55,45 +55,6 @@ struct Variant {
 }
 
 /// Contacts (truth, 0/1) and trunk height (m) per tick, episodes in `dataset::load`'s order.
-/// Per episode: the feet's contacts and the trunk's height at every tick.
-type Extras = (Vec<[f32; 4]>, Vec<f32>);
-
-fn extras(dir: &Path) -> Result<Vec<Extras>> {
-    let manifest = gaitd_expert::collect::read_manifest(dir).map_err(anyhow::Error::msg)?;
-    let mut out = Vec::new();
-    for info in &manifest.shards {
-        let bytes = std::fs::read(dir.join(&info.file))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes)?;
-        let ep: Vec<i32> = st
-            .tensor("episode")?
-            .data()
-            .chunks_exact(4)
-            .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        let contact = st.tensor("contact")?.data().to_vec();
-        let pos: Vec<f32> = st
-            .tensor("base_pos")?
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        let mut start = 0;
-        while start < ep.len() {
-            let mut end = start;
-            while end < ep.len() && ep[end] == ep[start] {
-                end += 1;
-            }
-            let c = (start..end)
-                .map(|t| std::array::from_fn(|i| contact[t * 4 + i] as f32))
-                .collect();
-            let h = (start..end).map(|t| pos[t * 3 + 2]).collect();
-            out.push((c, h));
-            start = end;
-        }
-    }
-    Ok(out)
-}
-
 struct Data {
     /// Per episode: states (`dim` wide, flat), actions, fell.
     states: Vec<Vec<f32>>,
@@ -105,7 +66,7 @@ struct Data {
     mask: Vec<f32>,
 }
 
-fn build(eps: &[Episode], ext: &[Extras], v: Variant) -> Data {
+fn build(eps: &[Episode], v: Variant) -> Data {
     let predicted = OBS_DIM + if v.contacts { 4 } else { 0 } + if v.height { 1 } else { 0 };
     let dim = predicted
         + if v.domain {
@@ -120,8 +81,7 @@ fn build(eps: &[Episode], ext: &[Extras], v: Variant) -> Data {
     mask[OBS_DIM..predicted].fill(1.0);
     let states = eps
         .iter()
-        .zip(ext)
-        .map(|(e, (c, h))| {
+        .map(|e| {
             let mut s = Vec::with_capacity(e.len() * dim);
             for t in 0..e.len() {
                 let mut f = e.frames[t];
@@ -130,10 +90,10 @@ fn build(eps: &[Episode], ext: &[Extras], v: Variant) -> Data {
                 }
                 s.extend_from_slice(&f);
                 if v.contacts {
-                    s.extend_from_slice(&c[t]);
+                    s.extend_from_slice(&e.contact[t]);
                 }
                 if v.height {
-                    s.push(h[t]);
+                    s.push(e.height[t]);
                 }
                 if v.domain {
                     s.extend_from_slice(&e.domain);
@@ -420,7 +380,6 @@ fn main() -> Result<()> {
     }
     let est = Estimator::new(&d.estimator, &d.manifest.normalisation, gaitd_mlp::Kernel::best())?;
     let mut eps = Vec::new();
-    let mut ext = Vec::new();
     let (mut train, mut val) = (Vec::new(), Vec::new());
     let extra_name = extra_dir
         .file_name()
@@ -434,12 +393,10 @@ fn main() -> Result<()> {
     };
     for (source, name) in sources.iter().enumerate() {
         let mut e = dataset::load(&data.join(name), source).with_context(|| name.to_string())?;
-        let x = extras(&data.join(name))?;
         anyhow::ensure!(
-            e.len() == x.len(),
-            "{name}: {} episodes, {} in the extras",
-            e.len(),
-            x.len()
+            e.iter()
+                .all(|ep| ep.contact.len() == ep.len() && ep.height.len() == ep.len()),
+            "{name}: the dataset does not record the feet's contacts and the trunk's position"
         );
         for ep in e.iter_mut() {
             gaitd_train::frames::fill_estimates(&est, &mut ep.frames);
@@ -454,7 +411,6 @@ fn main() -> Result<()> {
         train.extend(tr.iter().map(|i| i + eps.len()));
         val.extend(va.iter().map(|i| i + eps.len()));
         eps.extend(e);
-        ext.extend(x);
     }
     // TRAIN_SHARE=x: train on the first share x of the training episodes of each source (the
     // held-out set stays), the same samples per epoch: how the error scales with data.
@@ -585,7 +541,7 @@ fn main() -> Result<()> {
         if only.as_ref().is_some_and(|o| !o.contains(&i.to_string())) {
             continue;
         }
-        let data = build(&eps, &ext, *v);
+        let data = build(&eps, *v);
         let opts = FitOptions {
             max_epochs: epochs,
             batch: 512,

@@ -33,6 +33,10 @@ pub struct Episode {
     pub domain: Vec<f32>,
     /// The raw signals each frame was built from (only from [`load_raw`]).
     pub raw: Vec<RawTick>,
+    /// Truth, where the dataset records it (empty otherwise): the feet's contacts (1 =
+    /// touching; FR, FL, RR, RL) and the trunk's height, m.
+    pub contact: Vec<[f32; 4]>,
+    pub height: Vec<f32>,
 }
 
 impl Episode {
@@ -161,6 +165,23 @@ fn load_shard(
     };
     let power = s.f32s("power_w", 1)?;
     let fell = s.u8s("fell")?;
+    let contact = if s.has("contact") {
+        s.u8s("contact")?
+    } else {
+        Vec::new()
+    };
+    if !contact.is_empty() && contact.len() != s.ticks * 4 {
+        bail!(
+            "tensor contact: {} values, expected {} × 4",
+            contact.len(),
+            s.ticks
+        );
+    }
+    let base_pos = if s.has("base_pos") {
+        s.f32s("base_pos", 3)?
+    } else {
+        Vec::new()
+    };
     let domain_width = if s.has("domain") {
         s.st.tensor("domain")?.shape().get(1).copied().unwrap_or(1)
     } else {
@@ -220,6 +241,12 @@ fn load_shard(
             e.gyro.push(arr(&gyro, t));
             e.command.push(arr(&command, t));
             e.power_w.push(power[t]);
+            if !contact.is_empty() {
+                e.contact.push(std::array::from_fn(|i| contact[t * 4 + i] as f32));
+            }
+            if !base_pos.is_empty() {
+                e.height.push(base_pos[t * 3 + 2]);
+            }
         }
         out.push(e);
         start = end;

@@ -32,6 +32,21 @@ fn a_recorded_tick_gives_the_daemons_frame() {
     let _ = std::fs::remove_dir_all(&dir);
     let e = &eps[0];
     assert!(e.len() > 300, "{} ticks", e.len());
+    // The truth beside the frames: every tick's contacts and trunk height; standing, the feet
+    // touch the ground and the trunk is above it.
+    assert_eq!((e.contact.len(), e.height.len()), (e.len(), e.len()));
+    assert!(e.contact.iter().flatten().all(|&c| c == 0.0 || c == 1.0));
+    let last = e.len() - 1;
+    assert!(
+        e.contact[last].iter().sum::<f32>() >= 2.0,
+        "{:?}",
+        e.contact[last]
+    );
+    assert!(
+        e.height[last] > 0.15 && e.height[last] < 0.5,
+        "{} m",
+        e.height[last]
+    );
 
     let dreamer = gaitd_weights::random(1, &[16]).unwrap();
     // The training tool completes recorded frames with the estimator as the daemon does live.
