@@ -28,6 +28,9 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     }
     let report = std::fs::read_to_string(out.join("report/metrics.md")).unwrap();
     assert!(report.contains("| velocity |"), "{report}");
+    // The held-out rollouts are scored as the planner rolls out: the velocity slot from the
+    // estimator, and the dynamics' own prediction of it beside.
+    assert!(report.contains("base_lin_vel_dynamics"), "{report}");
     assert!(
         report.contains("## Estimator") && report.contains("dagger 1 estimator"),
         "{report}"

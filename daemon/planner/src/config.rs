@@ -60,6 +60,19 @@ pub enum InitMean {
     Policy,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RolloutVelocity {
+    /// The estimator on each rolled-out frame's history (the real frames, then the predicted
+    /// ones), as the daemon fills every real frame: the slot is the estimator's answer over 30
+    /// frames, which one frame and an action cannot predict (6-step error 0.30 of the
+    /// zero-change predictor's against the dynamics' 0.62, `tools/train/results/experiments/
+    /// dynamics-inputs`). About 1.5× the rollout's arithmetic.
+    Estimator,
+    /// The dynamics' own prediction of the slot, like any physical one.
+    Dynamics,
+}
+
 /// Most planner threads a config may ask for.
 pub const MAX_THREADS: usize = 64;
 
@@ -132,6 +145,8 @@ planner_parameters! {
     alphas: [f32; 6] = [1.0, 1.0, 1.0, 1.0, 0.1, 1.0],
     output: OutputMode = OutputMode::Sample,
     init_mean: InitMean = InitMean::Shifted,
+    /// Where a rolled-out frame's `base_lin_vel` comes from.
+    rollout_velocity: RolloutVelocity = RolloutVelocity::Estimator,
     seed: u64 = 1,
     /// "auto" or a kernel name (scalar, glam, avx2, avx512).
     kernel: String = "auto".into(),
@@ -488,6 +503,7 @@ mod tests {
             alphas = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
             output = "mean"
             init_mean = "policy"
+            rollout_velocity = "dynamics"
             seed = 9
             kernel = "scalar"
             chunk_rows = 7
@@ -519,6 +535,7 @@ mod tests {
             alphas: [1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
             output: OutputMode::Mean,
             init_mean: InitMean::Policy,
+            rollout_velocity: RolloutVelocity::Dynamics,
             seed: 9,
             kernel: "scalar".into(),
             chunk_rows: 7,
@@ -558,5 +575,7 @@ mod tests {
         assert!(toml::from_str::<PlannerSection>("typo = 1").is_err());
         assert!(toml::from_str::<PlannerSection>("calibrate = 1").is_err());
         assert!(toml::from_str::<PlannerSection>("momentum = \"sideways\"").is_err());
+        let e = toml::from_str::<PlannerSection>("rollout_velocity = \"guess\"").unwrap_err();
+        assert!(e.to_string().contains("rollout_velocity"), "{e}");
     }
 }

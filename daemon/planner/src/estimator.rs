@@ -1,7 +1,9 @@
 //! The estimator (the paper's adaptation module): the last `HISTORY` frames → the body's linear
 //! velocity, which no sensor measures. Its output fills the frame's `base_lin_vel` slot before
 //! the policy, the dynamics and the reward see the frame. The daemon and the training tool run
-//! this one implementation, so the estimate the networks were trained on is the one they get.
+//! this one implementation, so the estimate the networks were trained on is the one they get
+//! (a planner with the estimator in its rollouts sums the same network by frame: equal within
+//! 1e-5, `model::tests`).
 //!
 //! The estimator never reads its own earlier estimates: the `base_lin_vel` columns of its
 //! first layer are zeroed when it is packed, exactly as training masks those inputs.

@@ -1,9 +1,10 @@
 //! A regression fingerprint of the planner's arithmetic: hundreds of plans from fixed seeds,
 //! on random weights and on the committed trained weights (`weights/trained`), under the
-//! paper's and the realtime profile, on one and two threads, with the other output, warm-start
-//! and momentum modes, and with deadlines on a simulated clock (plans cut at every point). Each
-//! scenario hashes every plan's output (action, gait, iterations, fallback, returns) and the
-//! distribution it leaves behind (μ, σ and the next tick's warm start) bit for bit.
+//! paper's and the realtime profile, on one and two threads, with the other output, warm-start,
+//! momentum and rollout-velocity modes, and with deadlines on a simulated clock (plans cut at
+//! every point). Each scenario hashes every plan's output (action, gait, iterations, fallback,
+//! returns) and the distribution it leaves behind (μ, σ and the next tick's warm start) bit
+//! for bit.
 //!
 //! A refactoring must leave every hash as recorded here. A change meant to change the plans
 //! updates them: `cargo test -p gaitd-planner fingerprint -- --nocapture` prints the new ones.
@@ -11,7 +12,7 @@
 use gaitd_weights::obs::{slot, OBS_DIM as O};
 use gaitd_weights::Dreamer;
 
-use crate::config::{InitMean, Momentum, OutputMode, PlannerConfig};
+use crate::config::{InitMean, Momentum, OutputMode, PlannerConfig, RolloutVelocity};
 use crate::model::{Model, PlanInput, D};
 use crate::test_clock::fake_clock;
 
@@ -144,6 +145,7 @@ fn variant(base: PlannerConfig) -> PlannerConfig {
         momentum: Momentum::Previous,
         chunk_rows: 5,
         seed: 7,
+        rollout_velocity: RolloutVelocity::Dynamics,
         ..base
     }
 }
@@ -205,14 +207,14 @@ fn check(weights: &str, got: &[Scenario], want: &[u64]) {
 fn fingerprint_of_random_weights() {
     let d = gaitd_weights::random(3, &gaitd_weights::PAPER_HIDDEN).unwrap();
     let want = [
-        0x4245a15504f3fc15,
-        0x4245a15504f3fc15,
-        0x1dc26b8bdca0b122,
-        0x1dc26b8bdca0b122,
-        0x3956f0fffaf93dd9,
-        0x0912a9acc2e1b368,
-        0x5eb042cb8eeff0b6,
-        0xd6c6b12b403092bb,
+        0x93b149b3cca4cad9,
+        0x93b149b3cca4cad9,
+        0x2c9fbbd89960455b,
+        0x2c9fbbd89960455b,
+        0x665b87d12cbdbdb9,
+        0x662cce6e4925444f,
+        0x0c3d7658934b01f6,
+        0x47e53834a6a434a1,
     ];
     check("random", &fingerprint(&d), &want);
 }
@@ -220,14 +222,14 @@ fn fingerprint_of_random_weights() {
 #[test]
 fn fingerprint_of_trained_weights() {
     let want = [
-        0x53766d79fa7dbdbc,
-        0x53766d79fa7dbdbc,
-        0x26ac9df4b97f5aaa,
-        0x26ac9df4b97f5aaa,
-        0xd4ca6315ef2213bd,
-        0x163152c509a1ab9d,
-        0x0aed5d69eb766fb4,
-        0xbcbf9cb4e898fc78,
+        0x7229504d731d9101,
+        0x7229504d731d9101,
+        0x0f954a8535b1b07b,
+        0x0f954a8535b1b07b,
+        0xd633a58756335136,
+        0x19d8f8c4243966a6,
+        0x7bce6e1791a4c679,
+        0xb957209ab6e2fd04,
     ];
     check("trained", &fingerprint(&trained()), &want);
 }

@@ -17,7 +17,7 @@ mod test_clock;
 
 pub use calibrate::{Calibration, CalibrationSpec};
 pub use config::{
-    Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, PlannerSection,
+    Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, PlannerSection, RolloutVelocity,
     DEFAULT_CALIBRATION_SHARE, MAX_HORIZON, MAX_THREADS,
 };
 pub use estimator::{Estimator, EstimatorState, MAX_ESTIMATE};

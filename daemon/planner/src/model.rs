@@ -14,8 +14,10 @@ use rand_core::{RngCore, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use crate::config::{Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, MAX_HORIZON};
-use crate::estimator::{Estimator, EstimatorState};
+use crate::config::{
+    Budget, ConfigError, InitMean, Momentum, OutputMode, PlannerConfig, RolloutVelocity, MAX_HORIZON,
+};
+use crate::estimator::{Estimator, EstimatorState, MAX_ESTIMATE};
 use crate::factored::{Factored, FactoredScratch, VARYING, VARYING_LEN};
 use crate::normalise::Normaliser;
 use crate::pool::Pool;
@@ -137,6 +139,14 @@ struct Networks {
     dynamics: Factored,
     reward: Factored,
     value: Mlp,
+    /// The estimator on rolled-out frames, its first layer factored by frame as the policy's
+    /// (its `base_lin_vel` columns zeroed): `est_frames` gives a real frame's products with
+    /// every frame block, `est_tails[k − 1]` (with the first layer's activation; the real
+    /// frames' sum enters as its bias) the last k blocks on a row's k predicted frames, for
+    /// k = 1..=H (H: the terminal frame). Empty when the dynamics predicts the slot.
+    est_frames: Option<Mlp>,
+    est_tails: Vec<Mlp>,
+    est_head: Option<Mlp>,
 }
 
 #[derive(Clone)]
@@ -149,6 +159,10 @@ pub struct Model {
     policy_b1: Vec<f32>,
     policy_act1: MlpActivation,
     hidden1: usize,
+    /// The estimator's first-layer bias and width (rollout estimates).
+    est_b1: Vec<f32>,
+    est_act1: MlpActivation,
+    est_hidden: usize,
     /// Inputs of the dynamics' last layer (for the plain algorithm's count of work).
     dynamics_last_inputs: usize,
     /// Rows of a rollout chunk between two deadline checks.
@@ -177,12 +191,18 @@ pub struct Workspace {
     /// This plan's shared part of the dynamics' and the reward's first layers at step 0.
     z0_dynamics: Box<[f32]>,
     z0_reward: Box<[f32]>,
-    /// Policy copies' predicted frames, normalised, `[Mπ][H][O]`.
-    frames: Box<[f32]>,
     /// Per-frame first-layer products of the last `L` frames, a ring `[L][L · hidden]`;
-    /// `z_oldest` is the slot of the oldest frame.
+    /// `z_oldest` is the slot of the oldest frame. `ezring` is the same for the estimator
+    /// (rollout estimates only), and `est_shared[k − 1]` the real frames' part of its first
+    /// layer at rollout step k, bias included, `[H][hidden]`.
     zring: Box<[f32]>,
     z_oldest: usize,
+    ezring: Box<[f32]>,
+    est_shared: Box<[f32]>,
+    s_est_frames: Option<Scratch>,
+    /// The tick's estimate: its first layer's sum, and the layers after it.
+    est_pre: Box<[f32]>,
+    s_est_head: Option<Scratch>,
     s_frames: Scratch,
     s_tails: Vec<Scratch>,
     s_head: Scratch,
@@ -218,9 +238,16 @@ struct Lane {
     vin: Box<[f32]>,
     /// Step 0's varying inputs `[rows][VARYING_LEN]`.
     var: Box<[f32]>,
+    /// Each row's rolled-out frames ô_1..ô_H as the networks read them (grounded, normalised,
+    /// the velocity slot filled), `[rows][H][O]`: the estimator's and, for the policy copies
+    /// (lane 0's first rows), the policy's predicted history.
+    hist: Box<[f32]>,
     s_dynamics: FactoredScratch,
     s_reward: FactoredScratch,
     s_value: Scratch,
+    /// One scratch for every estimator tail: made for the widest, it fits the narrower ones.
+    s_est_tail: Option<Scratch>,
+    s_est_head: Option<Scratch>,
     sample_row_ns: f64,
     rollout_row_ns: f64,
     value_row_ns: f64,
@@ -239,6 +266,7 @@ struct Shared<'a> {
     seed: u64,
     z0_dynamics: &'a [f32],
     z0_reward: &'a [f32],
+    est_shared: &'a [f32],
     deadline: u64,
     clock: fn() -> u64,
 }
@@ -250,7 +278,6 @@ struct Parts<'a> {
     lanes: &'a mut [Lane],
     xs: &'a mut [f32],
     returns: &'a mut [f32],
-    frames: &'a mut [f32],
     pool: &'a Pool,
 }
 
@@ -265,13 +292,13 @@ impl Workspace {
                 seed,
                 z0_dynamics: &self.z0_dynamics,
                 z0_reward: &self.z0_reward,
+                est_shared: &self.est_shared,
                 deadline,
                 clock: self.clock,
             },
             lanes: &mut self.lanes,
             xs: &mut self.xs,
             returns: &mut self.returns,
-            frames: &mut self.frames,
             pool: &self.pool,
         }
     }
@@ -504,19 +531,20 @@ fn chunk_rows(configured: usize, kernel: Kernel) -> usize {
     tile * ((48 + tile / 2) / tile).max(1)
 }
 
-/// One linear layer (no bias, no activation) from a weight matrix.
+/// One layer without a bias from a weight matrix.
 fn linear(
     name: &'static str,
     inputs: usize,
     outputs: usize,
     weight: &[f32],
+    activation: MlpActivation,
     kernel: Kernel,
 ) -> Result<Mlp, PlannerError> {
     let bias = vec![0.0; outputs];
     let spec = LayerSpec {
         inputs,
         outputs,
-        activation: MlpActivation::Identity,
+        activation,
         weight,
         bias: &bias,
     };
@@ -559,11 +587,30 @@ fn check_weights(dreamer: &Dreamer, cfg: &PlannerConfig) -> Result<Normaliser, P
     Ok(norm)
 }
 
-/// The policy's first layer factored by frame ([`Networks::policy_frames`] and
-/// [`Networks::policy_tails`] for a horizon of `horizon` steps).
-fn factor_policy(
+/// Writes `frame`'s products with every frame block (`net`) into ring slot `slot` (every slot
+/// when `first`: until `L` frames have arrived the oldest repeat the first); zeros if the
+/// product fails (sizes are fixed at start-up, so it does not).
+fn push_products(net: &Mlp, frame: &[f32], ring: &mut [f32], s: &mut Scratch, slot: usize, first: bool) {
+    let zlen = ring.len() / L;
+    match net.forward(frame, O, 1, s) {
+        Ok(z) => ring[slot * zlen..(slot + 1) * zlen].copy_from_slice(z.row(0)),
+        Err(_) => ring[slot * zlen..(slot + 1) * zlen].fill(0.0),
+    }
+    if first {
+        for t in 1..L {
+            ring.copy_within(0..zlen, t * zlen);
+        }
+    }
+}
+
+/// A history network's first layer factored by frame ([`Networks::policy_frames`] and
+/// [`Networks::policy_tails`]): the per-frame products of one frame, and the last k frame
+/// blocks for k = 1..=`tails`, the tails with `tail_activation` (and no bias).
+fn factor_by_frame(
+    name: &'static str,
     first: &gaitd_weights::Layer,
-    horizon: usize,
+    tails: usize,
+    tail_activation: MlpActivation,
     kernel: Kernel,
 ) -> Result<(Mlp, Vec<Mlp>), PlannerError> {
     let hid = first.outputs;
@@ -575,18 +622,61 @@ fn factor_policy(
             by_frame[(t * hid + o) * O..(t * hid + o + 1) * O].copy_from_slice(src);
         }
     }
-    let policy_frames = linear("policy", O, L * hid, &by_frame, kernel)?;
-    let mut policy_tails = Vec::with_capacity(horizon);
-    for k in 1..horizon.max(1) {
+    let frames = linear(name, O, L * hid, &by_frame, MlpActivation::Identity, kernel)?;
+    let mut out = Vec::with_capacity(tails);
+    for k in 1..=tails {
         // The last k frame blocks: columns O(L − k) .. L·O.
         let mut tail = vec![0.0; hid * k * O];
         for o in 0..hid {
             let row = &first.weight[o * L * O..(o + 1) * L * O];
             tail[o * k * O..(o + 1) * k * O].copy_from_slice(&row[(L - k) * O..]);
         }
-        policy_tails.push(linear("policy", k * O, hid, &tail, kernel)?);
+        out.push(linear(name, k * O, hid, &tail, tail_activation, kernel)?);
     }
-    Ok((policy_frames, policy_tails))
+    Ok((frames, out))
+}
+
+/// The estimator packed for the rollouts ([`Networks::est_frames`], `est_tails`, `est_head`):
+/// its `base_lin_vel` columns zeroed, as [`Estimator::new`] packs it.
+type RolloutEstimator = (Mlp, Vec<Mlp>, Mlp);
+
+fn rollout_estimator(
+    net: &Network,
+    horizon: usize,
+    kernel: Kernel,
+) -> Result<RolloutEstimator, PlannerError> {
+    if net.inputs() != L * O || net.layers.len() < 2 {
+        return Err(PlannerError::Weights(format!(
+            "the estimator takes {} inputs in {} layers (expected {} in at least 2)",
+            net.inputs(),
+            net.layers.len(),
+            L * O
+        )));
+    }
+    let mut first = net.layers[0].clone();
+    for o in 0..first.outputs {
+        for t in 0..L {
+            let row = o * first.inputs + t * O;
+            first.weight[row + slot::BASE_LIN_VEL.start..row + slot::BASE_LIN_VEL.end].fill(0.0);
+        }
+    }
+    let (frames, tails) =
+        factor_by_frame("estimator", &first, horizon, activation(first.activation), kernel)?;
+    Ok((frames, tails, pack_layers("estimator", &net.layers[1..], kernel)?))
+}
+
+/// `out = bias + Σ_{t ≤ L−1−k} W₁,t · h_{t+k}` from a ring of per-frame products: the part of
+/// a history network's first layer that the real frames contribute `k` steps into a rollout.
+fn ring_sum(ring: &[f32], oldest: usize, bias: &[f32], k: usize, out: &mut [f32]) {
+    let hid = bias.len();
+    out.copy_from_slice(bias);
+    for t in 0..L - k {
+        let slot = (oldest + t + k) % L;
+        let z = &ring[(slot * L + t) * hid..(slot * L + t + 1) * hid];
+        for (p, v) in out.iter_mut().zip(z) {
+            *p += v;
+        }
+    }
 }
 
 impl Model {
@@ -601,7 +691,21 @@ impl Model {
         let norm = check_weights(dreamer, &cfg)?;
         let m = &dreamer.manifest;
         let first = &dreamer.policy.layers[0];
-        let (policy_frames, policy_tails) = factor_policy(first, cfg.horizon, kernel)?;
+        let tails = cfg.horizon.max(1) - 1;
+        let (policy_frames, policy_tails) =
+            factor_by_frame("policy", first, tails, MlpActivation::Identity, kernel)?;
+        let (est_frames, est_tails, est_head) = match cfg.rollout_velocity {
+            RolloutVelocity::Estimator => {
+                let (f, t, h) = rollout_estimator(&dreamer.estimator, cfg.horizon, kernel)?;
+                (Some(f), t, Some(h))
+            }
+            RolloutVelocity::Dynamics => (None, Vec::new(), None),
+        };
+        let est1 = dreamer
+            .estimator
+            .layers
+            .first()
+            .ok_or_else(|| PlannerError::Weights("the estimator network has no layers".into()))?;
         let mut discount = heapless::Vec::new();
         for k in 0..=cfg.horizon {
             let _ = discount.push(cfg.gamma.powi(k as i32));
@@ -613,6 +717,9 @@ impl Model {
             dynamics: Factored::new("dynamics", &predicted_dynamics(&dreamer.dynamics)?, kernel)?,
             reward: Factored::new("reward", &dreamer.reward.layers, kernel)?,
             value: pack("value", &dreamer.value, kernel)?,
+            est_frames,
+            est_tails,
+            est_head,
         };
         Ok(Model {
             estimator: Estimator::new(&dreamer.estimator, &m.normalisation, kernel)?,
@@ -621,6 +728,9 @@ impl Model {
             policy_b1: first.bias.clone(),
             policy_act1: activation(first.activation),
             hidden1: first.outputs,
+            est_b1: est1.bias.clone(),
+            est_act1: activation(est1.activation),
+            est_hidden: est1.outputs,
             dynamics_last_inputs: dreamer.dynamics.layers.last().map_or(0, |l| l.inputs),
             chunk_rows: chunk_rows(cfg.chunk_rows, kernel),
             norm,
@@ -666,7 +776,13 @@ impl Model {
         let dynamics = nets.dynamics.macs_per_row() + (O - slot::PREDICTED_LEN) * self.dynamics_last_inputs;
         let step = (dynamics + nets.reward.macs_per_row()) as u64;
         let policy = (L * O * self.hidden1 + nets.policy_head.macs_per_row()) as u64;
-        p * h * policy + (p + n * m) * (h * step + nets.value.macs_per_row() as u64)
+        // The plain algorithm runs the whole estimator on each rolled-out frame, the
+        // terminal one included.
+        let estimator = match &nets.est_head {
+            Some(head) => h * (L * O * self.est_hidden + head.macs_per_row()) as u64,
+            None => 0,
+        };
+        p * h * policy + (p + n * m) * (h * step + nets.value.macs_per_row() as u64 + estimator)
     }
 
     /// Allocates the one workspace the loop reuses.
@@ -682,9 +798,12 @@ impl Model {
             inp: vec![0.0; rows * IN].into_boxed_slice(),
             vin: vec![0.0; rows * O].into_boxed_slice(),
             var: vec![0.0; rows * VARYING_LEN].into_boxed_slice(),
+            hist: vec![0.0; rows * h * O].into_boxed_slice(),
             s_dynamics: nets.dynamics.scratch(rows),
             s_reward: nets.reward.scratch(rows),
             s_value: nets.value.scratch(rows),
+            s_est_tail: nets.est_tails.last().map(|t| t.scratch(rows)),
+            s_est_head: nets.est_head.as_ref().map(|e| e.scratch(rows)),
             sample_row_ns: 0.0,
             rollout_row_ns: 0.0,
             value_row_ns: 0.0,
@@ -703,9 +822,16 @@ impl Model {
             pool: Pool::new(threads, &c.worker_cpus),
             z0_dynamics: vec![0.0; nets.dynamics.hidden()].into_boxed_slice(),
             z0_reward: vec![0.0; nets.reward.hidden()].into_boxed_slice(),
-            frames: vec![0.0; p * h * O].into_boxed_slice(),
             zring: vec![0.0; L * L * self.hidden1].into_boxed_slice(),
             z_oldest: 0,
+            ezring: match nets.est_frames {
+                Some(_) => vec![0.0; L * L * self.est_hidden].into_boxed_slice(),
+                None => Box::new([]),
+            },
+            est_shared: vec![0.0; nets.est_tails.len() * self.est_hidden].into_boxed_slice(),
+            s_est_frames: nets.est_frames.as_ref().map(|e| e.scratch(1)),
+            est_pre: vec![0.0; self.est_hidden].into_boxed_slice(),
+            s_est_head: nets.est_head.as_ref().map(|e| e.scratch(1)),
             s_frames: nets.policy_frames.scratch(1),
             s_tails: nets.policy_tails.iter().map(|t| t.scratch(p)).collect(),
             s_head: nets.policy_head.scratch(p),
@@ -742,38 +868,61 @@ impl Model {
     /// the history: its normalised frame's products with every frame block of the policy's
     /// first layer. Until `L` frames have arrived the oldest slots repeat the first one.
     pub fn push_observation(&self, ws: &mut Workspace, o: &mut [f32; O]) {
-        self.estimator.push(&mut ws.est, o);
         let first = !ws.has_history;
         ws.has_history = true;
-        self.normalise(o, &mut ws.frame);
-        let zlen = L * self.hidden1;
         let slot = if first { 0 } else { ws.z_oldest };
-        match self.nets.policy_frames.forward(&ws.frame, O, 1, &mut ws.s_frames) {
-            Ok(z) => ws.zring[slot * zlen..(slot + 1) * zlen].copy_from_slice(z.row(0)),
-            Err(_) => ws.zring[slot * zlen..(slot + 1) * zlen].fill(0.0),
-        }
-        if first {
-            for s in 1..L {
-                ws.zring.copy_within(0..zlen, s * zlen);
+        let oldest = if first { 0 } else { (ws.z_oldest + 1) % L };
+        match (&self.nets.est_frames, &mut ws.s_est_frames) {
+            // With the rollouts' ring the estimate is its sum: the whole estimator's first
+            // layer, by frame, so the tick streams no third 2190-input matrix.
+            (Some(net), Some(s)) => {
+                self.normalise(o, &mut ws.frame);
+                push_products(net, &ws.frame, &mut ws.ezring, s, slot, first);
+                ring_sum(&ws.ezring, oldest, &self.est_b1, 0, &mut ws.est_pre);
+                let v = self.tick_estimate(ws);
+                o[slot::BASE_LIN_VEL].copy_from_slice(&v);
             }
-            ws.z_oldest = 0;
-        } else {
-            ws.z_oldest = (ws.z_oldest + 1) % L;
+            _ => {
+                self.estimator.push(&mut ws.est, o);
+            }
         }
+        self.normalise(o, &mut ws.frame);
+        push_products(
+            &self.nets.policy_frames,
+            &ws.frame,
+            &mut ws.zring,
+            &mut ws.s_frames,
+            slot,
+            first,
+        );
+        ws.z_oldest = oldest;
+    }
+
+    /// The estimate from the first layer's sum in `est_pre`, as [`Estimator::push`] gives it:
+    /// a non-finite estimate is 0, any other clamped to ±[`MAX_ESTIMATE`].
+    fn tick_estimate(&self, ws: &mut Workspace) -> [f32; obs::LIN_VEL_DIM] {
+        let mut v = [0.0; obs::LIN_VEL_DIM];
+        let (Some(head), Some(s)) = (&self.nets.est_head, &mut ws.s_est_head) else {
+            return v;
+        };
+        let hid = self.est_hidden;
+        gaitd_mlp::activate(self.est_act1, &mut ws.est_pre, 1, hid, hid);
+        if let Ok(out) = head.forward(&ws.est_pre, hid, 1, s) {
+            for (d, &e) in v.iter_mut().zip(out.row(0)) {
+                *d = if e.is_finite() {
+                    e.clamp(-MAX_ESTIMATE, MAX_ESTIMATE)
+                } else {
+                    0.0
+                };
+            }
+        }
+        v
     }
 
     /// `pre = b₁ + Σ_{t ≤ L−1−k} W₁,t · h_{t+k}`: the first layer's part that the real
     /// frames contribute at warm-start step `k`.
     fn shared_first_layer(&self, ws: &mut Workspace, k: usize) {
-        let hid = self.hidden1;
-        ws.pre.copy_from_slice(&self.policy_b1);
-        for t in 0..L - k {
-            let slot = (ws.z_oldest + t + k) % L;
-            let z = &ws.zring[(slot * L + t) * hid..(slot * L + t + 1) * hid];
-            for (p, v) in ws.pre.iter_mut().zip(z) {
-                *p += v;
-            }
-        }
+        ring_sum(&ws.zring, ws.z_oldest, &self.policy_b1, k, &mut ws.pre);
     }
 
     /// The first `rows` rows of `h1` (first hidden layer, before its activation) through the
@@ -891,6 +1040,10 @@ impl Model {
         for b in 0..p {
             ws.lanes[0].obs[b * O..(b + 1) * O].copy_from_slice(input.obs);
         }
+        // The copies keep the last gait at every step.
+        for x in ws.xs[m * c.horizon * D..(m + p) * c.horizon * D].chunks_exact_mut(D) {
+            x[A..].copy_from_slice(&input.gait_prev);
+        }
         ws.returns[m..m + p].fill(0.0);
         for k in 0..c.horizon {
             let step_start = clock();
@@ -914,26 +1067,33 @@ impl Model {
         }
     }
 
-    /// Warm-start step `k`: the copies' actions from the policy, one dynamics and reward step,
-    /// and each copy's predicted frame, normalised, appended to its history.
+    /// Warm-start step `k`: each copy's frame ô_k completed (appended to its history), its
+    /// action from the policy, then one dynamics and reward step.
     fn warm_step(&self, ws: &mut Workspace, input: &PlanInput, k: usize) {
         let c = &self.cfg;
         let (h, m, p) = (c.horizon, c.samples, c.policy_samples);
-        self.policy_step(ws, input, m, k);
+        {
+            let Parts {
+                shared, lanes, xs, ..
+            } = ws.parts(input, 0, input.deadline_ns);
+            self.prepare(&mut lanes[0], &shared, &xs[m * h * D..], 0..p, k);
+        }
+        self.policy_step(ws, m, k);
         let Parts {
             shared,
             lanes,
             xs,
             returns,
-            frames,
             ..
         } = ws.parts(input, 0, input.deadline_ns);
-        let lane = &mut lanes[0];
-        self.step(lane, &shared, &xs[m * h * D..], &mut returns[m..m + p], 0..p, k);
-        for copy in 0..p {
-            let f = (copy * h + k) * O;
-            self.normalised(&lane.obs[copy * O..(copy + 1) * O], &mut frames[f..f + O]);
-        }
+        self.advance(
+            &mut lanes[0],
+            &shared,
+            &xs[m * h * D..],
+            &mut returns[m..m + p],
+            0..p,
+            k,
+        );
     }
 
     /// Step 2: μ⁰ is the previous plan's mean shifted one step (`shifted`) or copy 0's
@@ -1006,7 +1166,7 @@ impl Model {
 
     /// The policy copies' actions at warm-start step `k`, written into their candidate rows;
     /// copy 0's are the actor-divergence reference.
-    fn policy_step(&self, ws: &mut Workspace, input: &PlanInput, m: usize, k: usize) {
+    fn policy_step(&self, ws: &mut Workspace, m: usize, k: usize) {
         let c = &self.cfg;
         let (h, p) = (c.horizon, c.policy_samples);
         // First hidden layer: the real frames' part (shared), plus at k > 0 each copy's
@@ -1017,7 +1177,7 @@ impl Model {
         if k == 0 {
             ws.h1[..hid].copy_from_slice(&ws.pre);
         } else if let Ok(tail) =
-            self.nets.policy_tails[k - 1].forward(&ws.frames, h * O, p, &mut ws.s_tails[k - 1])
+            self.nets.policy_tails[k - 1].forward(&ws.lanes[0].hist, h * O, p, &mut ws.s_tails[k - 1])
         {
             for copy in 0..p {
                 let row = &mut ws.h1[copy * hid..(copy + 1) * hid];
@@ -1043,7 +1203,6 @@ impl Model {
                     0.0
                 };
             }
-            ws.xs[x + A..x + D].copy_from_slice(&input.gait_prev);
         }
         let x0 = (m * h + k) * D;
         ws.cloned[k].copy_from_slice(&ws.xs[x0..x0 + A]);
@@ -1073,6 +1232,11 @@ impl Model {
             // invalid and the plan falls back instead of using stale values.
             ws.z0_dynamics.fill(f32::NAN);
             ws.z0_reward.fill(f32::NAN);
+        }
+        let hid = self.est_hidden;
+        for k in 1..=self.nets.est_tails.len() {
+            let out = &mut ws.est_shared[(k - 1) * hid..k * hid];
+            ring_sum(&ws.ezring, ws.z_oldest, &self.est_b1, k, out);
         }
     }
 
@@ -1170,7 +1334,8 @@ impl Model {
                 if would_miss(safety, &mut lane.rollout_row_ns, e - b, t, sh.deadline) {
                     return false;
                 }
-                self.step(lane, sh, xs, returns, b..e, k);
+                self.prepare(lane, sh, xs, b..e, k);
+                self.advance(lane, sh, xs, returns, b..e, k);
                 record(
                     &mut lane.rollout_row_ns,
                     ((sh.clock)() - t) as f64 / (e - b) as f64,
@@ -1201,11 +1366,71 @@ impl Model {
         }
     }
 
-    /// One step `k` for lane rows `rows`, whose trajectories and returns are `xs` and `returns`
-    /// from row 0: ground the step's gait, run dynamics and reward, add the discounted
-    /// reward and the two deployment terms, advance the observations and ground the step's
-    /// actions.
-    fn step(
+    /// Completes frame ô_k of lane rows `rows`: grounded with the step's gait and the clock
+    /// advanced `k` steps; at step 0 only its varying inputs are written (the rest is in the
+    /// shared parts), later the whole frame, normalised, into the row's history with the
+    /// velocity slot estimated ([`Model::estimate`]), and into the networks' input.
+    fn prepare(&self, lane: &mut Lane, sh: &Shared, xs: &[f32], rows: Range<usize>, k: usize) {
+        let h = self.cfg.horizon;
+        let freq = sh.input.obs[slot::GAIT_FREQ.start];
+        let phase = obs::wrap01(sh.input.clock_phase + freq * self.dt * k as f32);
+        for b in rows.clone() {
+            let x = &xs[(b * h + k) * D..(b * h + k + 1) * D];
+            let o = &mut lane.obs[b * O..(b + 1) * O];
+            obs::ground(o, Some((phase, [x[A], x[A + 1], x[A + 2]])), None);
+            if k == 0 {
+                let v = &mut lane.var[b * VARYING_LEN..(b + 1) * VARYING_LEN];
+                for (vi, &i) in v.iter_mut().zip(&VARYING[..VARYING_LEN - A]) {
+                    *vi = self.norm.slot(i, o[i]);
+                }
+            } else {
+                self.normalised(o, &mut lane.hist[(b * h + k - 1) * O..(b * h + k) * O]);
+            }
+        }
+        if k > 0 {
+            self.estimate(lane, sh, rows.clone(), k);
+            for b in rows {
+                let f = (b * h + k - 1) * O;
+                lane.inp[b * IN..b * IN + O].copy_from_slice(&lane.hist[f..f + O]);
+            }
+        }
+    }
+
+    /// With `rollout_velocity = "estimator"`, the velocity slot of frame ô_k (k ≥ 1) of lane
+    /// rows `rows`, whose history holds ô_1..ô_k: the estimator on the real frames k.. and
+    /// those k, written raw into the row's observation and normalised into its history.
+    /// Finite estimates are clamped as the daemon's are; a non-finite one stays, so the
+    /// candidate's return does.
+    fn estimate(&self, lane: &mut Lane, sh: &Shared, rows: Range<usize>, k: usize) {
+        let (Some(head), Some(s_head), Some(s_tail)) =
+            (&self.nets.est_head, &mut lane.s_est_head, &mut lane.s_est_tail)
+        else {
+            return;
+        };
+        let (h, hid, n) = (self.cfg.horizon, self.est_hidden, rows.len());
+        let hist = &mut lane.hist;
+        let shared = &sh.est_shared[(k - 1) * hid..k * hid];
+        let v = self.nets.est_tails[k - 1]
+            .forward_with_bias(&hist[rows.start * h * O..], h * O, n, shared, s_tail)
+            .and_then(|z| head.forward(z.data, z.stride, n, s_head));
+        for (r, b) in rows.enumerate() {
+            let (o, f) = (b * O, (b * h + k - 1) * O);
+            for (d, i) in slot::BASE_LIN_VEL.enumerate() {
+                let e = match &v {
+                    Ok(v) if v.row(r)[d].is_finite() => v.row(r)[d].clamp(-MAX_ESTIMATE, MAX_ESTIMATE),
+                    Ok(v) => v.row(r)[d],
+                    Err(_) => f32::NAN,
+                };
+                lane.obs[o + i] = e;
+                hist[f + i] = self.norm.slot(i, e);
+            }
+        }
+    }
+
+    /// Step `k`'s networks for lane rows `rows` (ô_k prepared): the actions into their inputs,
+    /// dynamics and reward, the discounted reward and the two deployment terms added to the
+    /// returns, the observations advanced and the step's actions grounded.
+    fn advance(
         &self,
         lane: &mut Lane,
         sh: &Shared,
@@ -1214,7 +1439,15 @@ impl Model {
         rows: Range<usize>,
         k: usize,
     ) {
-        self.step_inputs(lane, sh, xs, rows.clone(), k);
+        let h = self.cfg.horizon;
+        for b in rows.clone() {
+            let a = &xs[(b * h + k) * D..(b * h + k) * D + A];
+            if k == 0 {
+                lane.var[(b + 1) * VARYING_LEN - A..(b + 1) * VARYING_LEN].copy_from_slice(a);
+            } else {
+                lane.inp[b * IN + O..(b + 1) * IN].copy_from_slice(a);
+            }
+        }
         let Lane {
             inp,
             var,
@@ -1242,7 +1475,6 @@ impl Model {
             returns[rows].fill(f32::NAN);
             return;
         };
-        let h = self.cfg.horizon;
         for (r, b) in rows.enumerate() {
             returns[b] += self.discount[k] * self.step_reward(sh, xs, rew.row(r), b, k);
             let o = &mut predicted[b * O..(b + 1) * O];
@@ -1257,33 +1489,6 @@ impl Model {
                 &xs[(b * h + k - 1) * D..(b * h + k - 1) * D + A]
             };
             obs::ground(o, None, Some((action, last)));
-        }
-    }
-
-    /// Step `k`'s network inputs for lane rows `rows`: each row's observation grounded with
-    /// the step's gait and the clock advanced `k` steps, then at step 0 only its varying
-    /// inputs (the rest is in the shared parts), later the whole normalised observation and
-    /// the action.
-    #[inline]
-    fn step_inputs(&self, lane: &mut Lane, sh: &Shared, xs: &[f32], rows: Range<usize>, k: usize) {
-        let h = self.cfg.horizon;
-        let freq = sh.input.obs[slot::GAIT_FREQ.start];
-        let phase = obs::wrap01(sh.input.clock_phase + freq * self.dt * k as f32);
-        for b in rows {
-            let x = &xs[(b * h + k) * D..(b * h + k + 1) * D];
-            let o = &mut lane.obs[b * O..(b + 1) * O];
-            obs::ground(o, Some((phase, [x[A], x[A + 1], x[A + 2]])), None);
-            if k == 0 {
-                let v = &mut lane.var[b * VARYING_LEN..(b + 1) * VARYING_LEN];
-                for (vi, &i) in v.iter_mut().zip(&VARYING[..VARYING_LEN - A]) {
-                    *vi = self.norm.slot(i, o[i]);
-                }
-                v[VARYING_LEN - A..].copy_from_slice(&x[..A]);
-            } else {
-                let inp = &mut lane.inp[b * IN..(b + 1) * IN];
-                self.normalised(o, inp);
-                inp[O..].copy_from_slice(&x[..A]);
-            }
         }
     }
 
@@ -1326,9 +1531,7 @@ impl Model {
             if would_miss(c.deadline_safety, &mut lane.value_row_ns, e - b, t, sh.deadline) {
                 return false;
             }
-            for r in b..e {
-                self.normalised(&lane.obs[r * O..(r + 1) * O], &mut lane.vin[r * O..(r + 1) * O]);
-            }
+            self.terminal_frames(lane, sh, b..e);
             match self
                 .nets
                 .value
@@ -1348,6 +1551,37 @@ impl Model {
             b = e;
         }
         true
+    }
+
+    /// The terminal frames ô_H of lane rows `rows`, normalised into the value's input: the
+    /// clock advanced `H` steps (the gait stays the last step's), the velocity slot estimated
+    /// as at every step.
+    fn terminal_frames(&self, lane: &mut Lane, sh: &Shared, rows: Range<usize>) {
+        let h = self.cfg.horizon;
+        let freq = sh.input.obs[slot::GAIT_FREQ.start];
+        let phase = obs::wrap01(sh.input.clock_phase + freq * self.dt * h as f32);
+        for r in rows.clone() {
+            let o = &mut lane.obs[r * O..(r + 1) * O];
+            let g = [
+                o[slot::GAIT.start],
+                o[slot::GAIT.start + 1],
+                o[slot::GAIT.start + 2],
+            ];
+            obs::ground(o, Some((phase, g)), None);
+            self.normalised(o, &mut lane.vin[r * O..(r + 1) * O]);
+        }
+        if self.nets.est_head.is_some() {
+            for r in rows.clone() {
+                let f = (r * h + h - 1) * O;
+                lane.hist[f..f + O].copy_from_slice(&lane.vin[r * O..(r + 1) * O]);
+            }
+            self.estimate(lane, sh, rows.clone(), h);
+            for r in rows {
+                let f = (r * h + h - 1) * O + slot::BASE_LIN_VEL.start;
+                lane.vin[r * O + slot::BASE_LIN_VEL.start..r * O + slot::BASE_LIN_VEL.end]
+                    .copy_from_slice(&lane.hist[f..f + slot::BASE_LIN_VEL.len()]);
+            }
+        }
     }
 
     /// Top elites, softmax weights, weighted fit, clamp, momentum. Returns (best, elite mean)
@@ -1449,44 +1683,65 @@ impl Model {
 mod tests {
     use super::*;
 
-    #[test]
-    fn every_warm_start_step_matches_the_whole_policy_on_the_shifted_history() {
-        let d = gaitd_weights::random(11, &[64, 32]).unwrap();
-        let cfg = PlannerConfig {
-            horizon: 5,
-            iterations: 1,
-            samples: 8,
-            policy_samples: 3,
-            elites: 4,
-            // Noise-free copies, so every copy is checked exactly.
-            sigma_policy: 0.0,
-            ..PlannerConfig::paper()
-        };
-        let model = Model::new(&d, cfg).unwrap();
+    /// A model on random weights with a 33-frame real history pushed, the last 30 frames of
+    /// it normalised as an unfactored network reads them, and the current observation.
+    fn with_history(d: &Dreamer, cfg: PlannerConfig) -> (Model, Workspace, Vec<f32>, [f32; O]) {
+        let model = Model::new(d, cfg).unwrap();
         let mut ws = model.workspace();
         let mut o = [0.0; O];
         o[slot::PROJECTED_GRAVITY][2] = -1.0;
         o[slot::GAIT_FREQ.start] = 3.0;
-        // The real history, normalised, as the unfactored policy would read it.
         let mut history = Vec::new();
         for i in 0..33 {
             o[slot::JOINT_POS][i % 12] = 0.1 * (i % 5) as f32;
+            o[slot::BASE_ANG_VEL][i % 3] = 0.05 * (i % 7) as f32;
             model.push_observation(&mut ws, &mut o);
             let mut f = [0.0; O];
             model.normalise(&o, &mut f);
             history.extend_from_slice(&f);
         }
-        let history = &history[history.len() - L * O..];
-        let input = PlanInput::untimed(&o, 0.3, [0.5, 0.0, 0.0]);
-        model.plan(&mut ws, &input);
-        let (h, m, p) = (5, 8, 3);
+        let history = history[history.len() - L * O..].to_vec();
+        (model, ws, history, o)
+    }
+
+    /// The paper profile cut to one iteration of `samples` samples and `copies` policy copies.
+    fn one_iteration(horizon: usize, samples: usize, copies: usize) -> PlannerConfig {
+        PlannerConfig {
+            horizon,
+            iterations: 1,
+            samples,
+            policy_samples: copies,
+            elites: 4,
+            ..PlannerConfig::paper()
+        }
+    }
+
+    /// Row `b`'s input `k` steps into its rollout: the real frames k.., then its k predicted
+    /// frames from the lane's history.
+    fn window(history: &[f32], lane: &Lane, h: usize, b: usize, k: usize) -> Vec<f32> {
         let mut x = vec![0.0; L * O];
+        x[..(L - k) * O].copy_from_slice(&history[k * O..]);
+        x[(L - k) * O..].copy_from_slice(&lane.hist[b * h * O..(b * h + k) * O]);
+        x
+    }
+
+    #[test]
+    fn every_warm_start_step_matches_the_whole_policy_on_the_shifted_history() {
+        let d = gaitd_weights::random(11, &[64, 32]).unwrap();
+        let cfg = PlannerConfig {
+            // Noise-free copies, so every copy is checked exactly.
+            sigma_policy: 0.0,
+            ..one_iteration(5, 8, 3)
+        };
+        let (model, mut ws, history, o) = with_history(&d, cfg);
+        let input = PlanInput::untimed(&o, 0.3, [0.5, 0.0, 0.0]);
+        assert_eq!(model.warm_start(&mut ws, &input), Fallback::None);
+        let (h, m, p) = (5, 8, 3);
         for copy in 0..p {
             for k in 0..h {
-                // The copy's input at step k: real frames k.., then its k predicted frames.
-                x[..(L - k) * O].copy_from_slice(&history[k * O..]);
-                x[(L - k) * O..].copy_from_slice(&ws.frames[copy * h * O..(copy * h + k) * O]);
-                let want = d.policy.forward_reference(&x);
+                let want = d
+                    .policy
+                    .forward_reference(&window(&history, &ws.lanes[0], h, copy, k));
                 let got = &ws.xs[((m + copy) * h + k) * D..((m + copy) * h + k) * D + A];
                 for (g, w) in got.iter().zip(&want) {
                     let w = w.clamp(-model.action_clip, model.action_clip);
@@ -1495,6 +1750,82 @@ mod tests {
                         "copy {copy} step {k}: {got:?} vs {want:?}"
                     );
                 }
+            }
+        }
+    }
+
+    /// The rolled-out frames' velocity is the whole estimator's on each row's shifted history,
+    /// at every step and the terminal frame, for the policy copies and for samples rolled out
+    /// in chunks that do not divide the rows.
+    #[test]
+    fn every_rolled_out_velocity_is_the_whole_estimator_on_the_shifted_history() {
+        let d = gaitd_weights::random(5, &[64, 32]).unwrap();
+        let cfg = PlannerConfig {
+            chunk_rows: 4,
+            ..one_iteration(4, 11, 3)
+        };
+        let (h, m, p) = (4, 11, 3);
+        let (model, mut ws, history, o) = with_history(&d, cfg);
+        let input = PlanInput::untimed(&o, 0.7, [0.25, 0.5, 0.0]);
+        let check = |ws: &Workspace, rows: usize, what: &str| {
+            for b in 0..rows {
+                for k in 1..=h {
+                    let mut x = window(&history, &ws.lanes[0], h, b, k);
+                    for t in 0..L {
+                        x[t * O + slot::BASE_LIN_VEL.start..t * O + slot::BASE_LIN_VEL.end].fill(0.0);
+                    }
+                    let want = d.estimator.forward_reference(&x);
+                    let got = &ws.lanes[0].hist[(b * h + k - 1) * O..][slot::BASE_LIN_VEL];
+                    for ((g, w), i) in got.iter().zip(&want).zip(slot::BASE_LIN_VEL) {
+                        let w = model.norm.slot(i, w.clamp(-MAX_ESTIMATE, MAX_ESTIMATE));
+                        assert!(
+                            (g - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                            "{what} {b} step {k}: {g} vs {w}"
+                        );
+                    }
+                }
+            }
+        };
+        assert_eq!(model.warm_start(&mut ws, &input), Fallback::None);
+        check(&ws, p, "copy");
+        let out = model.plan(&mut ws, &input);
+        assert_eq!((out.fallback, out.iterations), (Fallback::None, 1));
+        check(&ws, m, "sample");
+        // The dynamics' own prediction differs (random weights), so the check could fail.
+        let mut direct = model.clone();
+        direct.cfg.rollout_velocity = RolloutVelocity::Dynamics;
+        let direct = Model::new(&d, direct.cfg.clone()).unwrap();
+        let (_, mut ws2, _, _) = with_history(&d, direct.cfg.clone());
+        assert_eq!(direct.warm_start(&mut ws2, &input), Fallback::None);
+        let (a, b) = (&ws.lanes[0].hist[..p * h * O], &ws2.lanes[0].hist[..p * h * O]);
+        assert!(a.iter().zip(b).any(|(x, y)| (x - y).abs() > 1e-3));
+    }
+
+    /// With the rollouts' estimator ring, the tick's estimate is taken from it: it must be
+    /// the whole estimator's (`Estimator::push`, what training filled the frames with)
+    /// through the padded start, a non-finite value and a reset.
+    #[test]
+    fn the_ticks_estimate_from_the_ring_is_the_estimators() {
+        let d = gaitd_weights::random(8, &[64, 32]).unwrap();
+        let model = Model::new(&d, PlannerConfig::realtime()).unwrap();
+        assert!(model.nets.est_frames.is_some());
+        let mut ws = model.workspace();
+        let est = Estimator::new(&d.estimator, &d.manifest.normalisation, model.kernel).unwrap();
+        let mut st = est.state();
+        for i in 0..45 {
+            if i == 37 {
+                model.reset(&mut ws);
+                est.reset(&mut st);
+            }
+            let mut o: [f32; O] = std::array::from_fn(|j| ((i * 5 + j * 3) % 13) as f32 * 0.08 - 0.4);
+            if i == 20 {
+                o[slot::JOINT_VEL.start] = f32::NAN;
+            }
+            let mut want = o;
+            let w = est.push(&mut st, &mut want);
+            model.push_observation(&mut ws, &mut o);
+            for (g, w) in o[slot::BASE_LIN_VEL].iter().zip(&w) {
+                assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "tick {i}: {g} vs {w}");
             }
         }
     }

@@ -3,7 +3,9 @@
 //! 1. This core's FMA peak at 128, 256 and 512 bits (independent FMA chains).
 //! 2. MLP kernel throughput on the planner's layer shapes, against the peak of its width.
 //! 3. Plan latency (p50 / p99 / p99.9, and its breakdown) for the `paper` and `realtime`
-//!    profiles on random weights of the paper's shapes.
+//!    profiles on random weights of the paper's shapes: with the dynamics' rolled-out velocity
+//!    (the algorithm the JAX reference runs), then as they ship (the estimator on the
+//!    rolled-out frames).
 //! 4. The same plans in jit-compiled JAX (tools/bench/jax), pinned to the same core.
 //!
 //! Everything runs pinned to one core (`--core`), so the ratios compare like with like.
@@ -20,7 +22,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use gaitd_mlp::{Activation, Kernel};
-use gaitd_planner::PlannerConfig;
+use gaitd_planner::{PlannerConfig, RolloutVelocity};
 use gaitd_weights::Dreamer;
 
 #[derive(Parser, Debug)]
@@ -131,11 +133,19 @@ fn main() -> Result<()> {
     gaitd_weights::write_random(&weights_dir, 1, &gaitd_weights::PAPER_HIDDEN)
         .context("writing random weights")?;
     let dreamer = gaitd_weights::load(&weights_dir)?;
+    // The algorithm the JAX reference runs (and the roofline splits): the dynamics predicts
+    // the rolled-out velocity. The profiles' own setting, the estimator on the rolled-out
+    // frames, after it.
+    let by_dynamics = |c: PlannerConfig| PlannerConfig {
+        rollout_velocity: RolloutVelocity::Dynamics,
+        ..c
+    };
     let profiles = [
-        (PlannerConfig::paper(), cli.paper_plans),
-        (PlannerConfig::realtime(), cli.realtime_plans),
+        (by_dynamics(PlannerConfig::paper()), cli.paper_plans),
+        (by_dynamics(PlannerConfig::realtime()), cli.realtime_plans),
     ];
     let rust_p50 = plan_rows(&mut out, &dreamer, &profiles, cli.threads)?;
+    estimator_plan_rows(&mut out, &dreamer, &profiles, &rust_p50)?;
 
     // 3b. The roofline of the paper plan with the best kernel.
     if !skip {
@@ -247,14 +257,69 @@ fn kernel_rows(out: &mut String, peaks: &[(u32, Option<f64>)], widest: f64, skip
 /// A plan profile and its plan count, as the table's configuration cell says it.
 fn describe(cfg: &PlannerConfig, n: usize) -> String {
     format!(
-        "{}: H {} N {} M {} Mπ {} ({} sample-steps), {n} plans",
+        "{}: H {} N {} M {} Mπ {} ({} sample-steps), rollout velocity from the {}, {n} plans",
         cfg.profile,
         cfg.horizon,
         cfg.iterations,
         cfg.samples,
         cfg.policy_samples,
-        cfg.sample_steps()
+        cfg.sample_steps(),
+        match cfg.rollout_velocity {
+            RolloutVelocity::Estimator => "estimator",
+            RolloutVelocity::Dynamics => "dynamics",
+        }
     )
+}
+
+/// One plan-latency row of `r`.
+fn plan_row(
+    out: &mut String,
+    cfg: &PlannerConfig,
+    n: usize,
+    by: String,
+    r: &plans::PlanResult,
+    detail: String,
+) {
+    print_row(
+        out,
+        &Row {
+            what: "plan".into(),
+            by,
+            config: describe(cfg, n),
+            p50: Some(r.total.p50),
+            p99: Some(r.total.p99),
+            p999: Some(r.total.p999),
+            max: Some(r.total.max),
+            gflops: Some(r.gflops),
+            detail,
+            ..Row::default()
+        },
+    );
+}
+
+/// Each profile as it ships (the estimator on the rolled-out frames), one thread, against the
+/// same profile with the dynamics' velocity (`rust_p50`).
+fn estimator_plan_rows(
+    out: &mut String,
+    dreamer: &Dreamer,
+    profiles: &[(PlannerConfig, usize)],
+    rust_p50: &[(PlannerConfig, f64)],
+) -> Result<()> {
+    for ((cfg, n), (_, base)) in profiles.iter().zip(rust_p50) {
+        let cfg = PlannerConfig {
+            rollout_velocity: RolloutVelocity::Estimator,
+            ..cfg.clone()
+        };
+        let r = plans::time_plans(dreamer, cfg.clone(), *n)?;
+        let detail = format!(
+            "{:.2}× the plan with the dynamics' velocity at p50; p50 warm start {:.3} / rollouts {:.3} ms",
+            r.total.p50 / base,
+            r.warm.p50,
+            r.rollout.p50
+        );
+        plan_row(out, &cfg, *n, format!("gaitd ({})", r.kernel), &r, detail);
+    }
+    Ok(())
 }
 
 /// The plan latency of each profile on one thread (and the paper plan on `threads` too).
@@ -268,24 +333,11 @@ fn plan_rows(
     let mut rust_p50 = Vec::new();
     for (cfg, n) in profiles {
         let r = plans::time_plans(dreamer, cfg.clone(), *n)?;
-        print_row(
-            out,
-            &Row {
-                what: "plan".into(),
-                by: format!("gaitd ({})", r.kernel),
-                config: describe(cfg, *n),
-                p50: Some(r.total.p50),
-                p99: Some(r.total.p99),
-                p999: Some(r.total.p999),
-                max: Some(r.total.max),
-                gflops: Some(r.gflops),
-                detail: format!(
-                    "p50 warm start {:.3} / rollouts {:.3} / refit {:.3} ms",
-                    r.warm.p50, r.rollout.p50, r.refit.p50
-                ),
-                ..Row::default()
-            },
+        let detail = format!(
+            "p50 warm start {:.3} / rollouts {:.3} / refit {:.3} ms",
+            r.warm.p50, r.rollout.p50, r.refit.p50
         );
+        plan_row(out, cfg, *n, format!("gaitd ({})", r.kernel), &r, detail);
         rust_p50.push((cfg.clone(), r.total.p50));
         if cfg.profile == "paper" && threads > 1 {
             threaded_plan_row(out, dreamer, cfg, *n, threads, &r)?;
@@ -311,26 +363,18 @@ fn threaded_plan_row(
         },
         n,
     )?;
-    print_row(
-        out,
-        &Row {
-            what: "plan".into(),
-            by: format!("gaitd ({}, {} threads)", rk.kernel, rk.threads),
-            config: describe(cfg, n),
-            p50: Some(rk.total.p50),
-            p99: Some(rk.total.p99),
-            p999: Some(rk.total.p999),
-            max: Some(rk.total.max),
-            gflops: Some(rk.gflops),
-            detail: format!(
-                "{:.2}× the 1-thread plan at p50; plans {} the 1-thread plans (same seed); p50 rollouts {:.3} ms",
-                one.total.p50 / rk.total.p50,
-                if rk.plans_hash == one.plans_hash { "identical to" } else { "DIFFERENT from" },
-                rk.rollout.p50
-            ),
-            ..Row::default()
+    let detail = format!(
+        "{:.2}× the 1-thread plan at p50; plans {} the 1-thread plans (same seed); p50 rollouts {:.3} ms",
+        one.total.p50 / rk.total.p50,
+        if rk.plans_hash == one.plans_hash {
+            "identical to"
+        } else {
+            "DIFFERENT from"
         },
+        rk.rollout.p50
     );
+    let by = format!("gaitd ({}, {} threads)", rk.kernel, rk.threads);
+    plan_row(out, cfg, n, by, &rk, detail);
     Ok(())
 }
 

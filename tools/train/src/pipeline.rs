@@ -667,7 +667,16 @@ fn finish(
     let horizon_cut = (0.01f32.ln() / p.gamma.ln()).ceil() as usize;
     let ret = targets::returns(&corpus.episodes, &scales, p.gamma, &fall_reward, horizon_cut);
     let opts = fit_opts(p, p.model_epochs, 1e-3, p.seed + 100);
-    let (dynamics, dm) = roles::train_dynamics(corpus, &p.hidden, p.horizon, &opts, Some(&ck("dynamics")))?;
+    // Scored as the planner rolls out: the estimator fills the rolled-out velocity.
+    let estimator = Estimator::new(&estimator_net, &normalisation(corpus), Kernel::best())?;
+    let (dynamics, dm) = roles::train_dynamics(
+        corpus,
+        &p.hidden,
+        p.horizon,
+        &opts,
+        Some(&ck("dynamics")),
+        Some(&estimator),
+    )?;
     clock.lap("dynamics");
     let (reward, rm) = roles::train_reward(corpus, &ret, &p.hidden, &opts, Some(&ck("reward")))?;
     clock.lap("reward");

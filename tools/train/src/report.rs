@@ -113,6 +113,17 @@ pub fn markdown(m: &Metrics) -> String {
             g.multi_step / g.multi_step_zero_change.max(1e-12)
         );
     }
+    if d.groups
+        .iter()
+        .any(|g| g.group == crate::roles::DYNAMICS_OWN_VELOCITY)
+    {
+        s.push_str(
+            "\nThe rollouts fill the velocity slot as the planner does (`rollout_velocity = \"estimator\"`): \
+             `base_lin_vel` is the estimator on the rolled-out frames, `base_lin_vel_dynamics` the \
+             dynamics' own prediction of the slot along the same rollouts (one step from the \
+             estimated slot it was given).\n",
+        );
+    }
     s.push_str(
         "\n## Reward and value (held-out R² per term)\n\n| term | reward R² | value R² |\n|---|---|---|\n",
     );

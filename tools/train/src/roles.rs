@@ -15,6 +15,7 @@ use anyhow::Result;
 use candle_core::Tensor;
 use gaitd_weights::obs::{slot, ACTION_DIM, HISTORY, OBS_DIM};
 use gaitd_weights::Network;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::Episode;
@@ -274,12 +275,23 @@ pub struct GroupError {
     pub multi_step_zero_change: f64,
 }
 
+/// The held-out group of the dynamics' own velocity prediction, beside `base_lin_vel` (what
+/// the planner's rollouts carry) when the held-out rollouts run the estimator.
+pub const DYNAMICS_OWN_VELOCITY: &str = "base_lin_vel_dynamics";
+
+/// Trains the dynamics model. With `estimator`, the held-out rollouts fill each rolled-out
+/// frame's velocity slot as the planner does (`rollout_velocity = "estimator"`): the
+/// estimator on the data's frames up to the start and the rolled-out frames after it; the
+/// `base_lin_vel` group then measures that, and [`DYNAMICS_OWN_VELOCITY`] the dynamics' own
+/// prediction of the slot along the same rollouts (one step from the estimated slot it was
+/// given, not its open loop).
 pub fn train_dynamics(
     c: &Corpus,
     hidden: &[usize],
     horizon: usize,
     opts: &FitOptions,
     ckpt: Option<&Path>,
+    estimator: Option<&gaitd_planner::Estimator>,
 ) -> Result<(Network, DynamicsMetrics)> {
     let h = horizon.max(1);
     let tr = c.samples(&c.train, |_| h);
@@ -350,24 +362,56 @@ pub fn train_dynamics(
         Ok(loss)
     })?;
     // Held-out errors per group, model against zero change.
-    let mut sums = vec![[0f64; 4]; PHYSICAL.len()];
+    let mut groups: Vec<(&str, Range<usize>)> = PHYSICAL.to_vec();
+    if estimator.is_some() {
+        groups.push((DYNAMICS_OWN_VELOCITY, slot::BASE_LIN_VEL));
+    }
+    let mut sums = vec![[0f64; 4]; groups.len()];
     let mut count = 0usize;
     let all: Vec<usize> = (0..va.len()).collect();
     for chunk in all.chunks(4096) {
         let (os, acts) = gather(&va, chunk)?;
         let mut o = os[0].clone();
         let first: Vec<f32> = os[0].flatten_all()?.to_vec1()?;
+        // One estimator history per row: the data's frames up to the rollout's start.
+        let mut hist: Vec<_> = match estimator {
+            Some(est) => chunk
+                .par_iter()
+                .map(|&i| {
+                    let (e, t0) = va[i];
+                    let mut st = est.state();
+                    for f in &c.episodes[e].frames[t0.saturating_sub(HISTORY - 1)..=t0] {
+                        est.push(&mut st, &mut f.clone());
+                    }
+                    st
+                })
+                .collect(),
+            None => Vec::new(),
+        };
         for k in 0..h {
-            let (_, next) = step(&o, &acts[k], &os[k + 1])?;
+            let (_, mut next) = step(&o, &acts[k], &os[k + 1])?;
+            let own: Vec<f32> = next.flatten_all()?.to_vec1()?;
+            if let Some(est) = estimator {
+                let mut p = own.clone();
+                p.par_chunks_mut(OBS_DIM)
+                    .zip(hist.par_iter_mut())
+                    .for_each(|(row, st)| {
+                        let mut f: [f32; OBS_DIM] = row.try_into().unwrap_or([0.0; OBS_DIM]);
+                        est.push(st, &mut f);
+                        row[slot::BASE_LIN_VEL].copy_from_slice(&f[slot::BASE_LIN_VEL]);
+                    });
+                next = tensor(p, chunk.len(), OBS_DIM)?;
+            }
             if k == 0 || k == h - 1 {
                 let p: Vec<f32> = next.flatten_all()?.to_vec1()?;
                 let t: Vec<f32> = os[k + 1].flatten_all()?.to_vec1()?;
                 let col = if k == 0 { 0 } else { 2 };
                 for r in 0..chunk.len() {
-                    for (g, (_, range)) in PHYSICAL.iter().enumerate() {
+                    for (g, (name, range)) in groups.iter().enumerate() {
+                        let pred = if *name == DYNAMICS_OWN_VELOCITY { &own } else { &p };
                         for j in range.clone() {
                             let i = r * OBS_DIM + j;
-                            sums[g][col] += (((p[i] - t[i]) / c.std[j]) as f64).powi(2);
+                            sums[g][col] += (((pred[i] - t[i]) / c.std[j]) as f64).powi(2);
                             sums[g][col + 1] += (((first[i] - t[i]) / c.std[j]) as f64).powi(2);
                         }
                     }
@@ -383,7 +427,7 @@ pub fn train_dynamics(
         }
         count += chunk.len();
     }
-    let groups = PHYSICAL
+    let groups = groups
         .iter()
         .zip(&sums)
         .map(|((name, r), s)| {
