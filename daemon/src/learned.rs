@@ -416,12 +416,20 @@ mod tests {
                 last_action: &[0.0; ACTION_DIM],
             },
         );
-        // The estimator completes the frame from the (fresh) history.
+        // The estimator completes the frame from the (fresh) history: with the estimator in
+        // the rollouts the planner sums it by frame from its ring, equal within rounding.
         let est = l.model().estimator();
         let v = est.push(&mut est.state(), &mut want);
         assert!(v.iter().any(|&x| x != 0.0), "{v:?}");
-        assert_eq!(&l.frame()[obs::slot::BASE_LIN_VEL], &v);
-        assert_eq!(l.frame(), &want);
+        let got = l.frame();
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            let tol = if obs::slot::BASE_LIN_VEL.contains(&i) {
+                1e-5 * (1.0 + w.abs())
+            } else {
+                0.0
+            };
+            assert!((g - w).abs() <= tol, "slot {i}: {g} vs {w}");
+        }
     }
 
     #[test]
