@@ -22,14 +22,21 @@ fn body(c: &LowCmd) -> Vec<u32> {
     v
 }
 
-/// Replays `records` through a fresh daemon controller of `mode`; the ticks whose command
-/// differs from the recorded one.
-fn replay(records: &[Record], mode: Mode, weights: &Path) -> Vec<usize> {
+/// The daemon's config file of a run, if any (workspace-relative), and the config it gives.
+fn config(file: Option<&str>) -> Config {
+    file.map_or_else(Config::default, |f| {
+        Config::from_file(&workspace_root().join(f)).unwrap()
+    })
+}
+
+/// Replays `records` through a fresh daemon controller of `mode` (config file `file`); the
+/// ticks whose command differs from the recorded one.
+fn replay(records: &[Record], mode: Mode, weights: &Path, file: Option<&str>) -> Vec<usize> {
     let cfg = Config {
         mode,
         clocking: Clocking::Lockstep,
         weights: Some(weights.to_path_buf()),
-        ..Config::default()
+        ..config(file)
     };
     let d = gaitd_weights::load(weights).unwrap();
     let learned = Learned::new(&cfg, &d).unwrap();
@@ -51,19 +58,18 @@ fn replay(records: &[Record], mode: Mode, weights: &Path) -> Vec<usize> {
     differ
 }
 
-fn record_and_replay(test: &str, mode: &str, m: Mode, ticks: u64) {
+fn record_and_replay(test: &str, mode: &str, m: Mode, ticks: u64, file: Option<&str>) {
     let _serial = gaitd_e2e::exclusive();
     let dir = Scratch::new(test);
     let rec = dir.path("run.rec");
     let weights = workspace_root().join("weights/trained");
     let (rec_s, weights_s) = (rec.display().to_string(), weights.display().to_string());
-    let (daemon, sim) = lockstep_pair(
-        test,
-        "walk_push.toml",
-        &[],
-        &["--mode", mode, "--weights", &weights_s, "--record", &rec_s],
-        ticks,
-    );
+    let mut args = vec!["--mode", mode, "--weights", &weights_s, "--record", &rec_s];
+    let file_s = file.map(|f| workspace_root().join(f).display().to_string());
+    if let Some(f) = &file_s {
+        args.extend(["--config", f]);
+    }
+    let (daemon, sim) = lockstep_pair(test, "walk_push.toml", &[], &args, ticks);
     daemon.assert_success();
     assert!(sim.stdout.contains("fallen no"), "{}", sim.stdout);
     let records = record::read(&rec).unwrap();
@@ -73,7 +79,7 @@ fn record_and_replay(test: &str, mode: &str, m: Mode, ticks: u64) {
         .filter(|r| r.has_operator && r.operator.mode == gaitd_schema::operator_mode::WALK)
         .count();
     assert!(walking > 300, "the run must walk: {walking} walking ticks");
-    let differ = replay(&records, m, &weights);
+    let differ = replay(&records, m, &weights, file);
     assert!(
         differ.is_empty(),
         "{} of {} replayed commands differ, first at tick {:?}",
@@ -88,7 +94,7 @@ fn record_and_replay(test: &str, mode: &str, m: Mode, ticks: u64) {
         Mode::Policy
     };
     assert!(
-        !replay(&records, other, &weights).is_empty(),
+        !replay(&records, other, &weights, file).is_empty(),
         "{other:?} replayed identically"
     );
 }
@@ -96,12 +102,20 @@ fn record_and_replay(test: &str, mode: &str, m: Mode, ticks: u64) {
 #[test]
 fn a_recorded_policy_walk_replays_to_identical_commands() {
     // Stands up, then walks from 4 s (walk_push.toml): 6 s of ticks.
-    record_and_replay("replay-policy", "policy", Mode::Policy, 1980);
+    record_and_replay("replay-policy", "policy", Mode::Policy, 1980, None);
 }
 
 #[test]
 fn a_recorded_mppi_walk_replays_to_identical_commands() {
-    record_and_replay("replay-mppi", "mppi", Mode::Mppi, 1650);
+    // The planner as `make demo` runs it: the realtime profile's own sampling (σ 0.5) falls in
+    // this scenario's walk since the policy copies' frames carry their own step's clock.
+    record_and_replay(
+        "replay-mppi",
+        "mppi",
+        Mode::Mppi,
+        1650,
+        Some("tools/demo/mppi-trained.toml"),
+    );
 }
 
 #[test]
