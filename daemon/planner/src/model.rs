@@ -881,12 +881,17 @@ impl Model {
                 ring_sum(&ws.ezring, oldest, &self.est_b1, 0, &mut ws.est_pre);
                 let v = self.tick_estimate(ws);
                 o[slot::BASE_LIN_VEL].copy_from_slice(&v);
+                // Only the velocity slots changed since the frame was normalised.
+                for i in slot::BASE_LIN_VEL {
+                    let n = self.norm.slot(i, o[i]);
+                    ws.frame[i] = if n.is_finite() { n } else { 0.0 };
+                }
             }
             _ => {
                 self.estimator.push(&mut ws.est, o);
+                self.normalise(o, &mut ws.frame);
             }
         }
-        self.normalise(o, &mut ws.frame);
         push_products(
             &self.nets.policy_frames,
             &ws.frame,
