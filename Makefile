@@ -21,6 +21,8 @@ build: setup
 demo: build
 	target/release/gaitd-demo
 
+# Without incremental caches (2 GB on a fresh clone, of no use to a one-off run).
+test: export CARGO_INCREMENTAL := 0
 test: setup
 	$(CARGO) fmt --all --check
 	$(CARGO) build --workspace --bins

@@ -317,6 +317,7 @@ impl Config {
             session_stale_ns: self.session_takeover_ms as u64 * 1_000_000,
             truth: false,
             alloc_count_after_ticks: self.rate_hz as u64,
+            alloc_traces: 0,
             record,
         }
     }

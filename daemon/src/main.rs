@@ -87,6 +87,20 @@ struct Cli {
 /// name one: `GAITD_PLANNER_KERNEL=glam` stands in for a slower robot computer.
 const KERNEL_ENV: &str = "GAITD_PLANNER_KERNEL";
 
+/// A diagnostic: print a backtrace for each of the first N heap operations counted inside the
+/// loop (the summary's "allocations in loop"), to find where they come from.
+const ALLOC_TRACE_ENV: &str = "GAITD_ALLOC_TRACE";
+
+fn alloc_traces() -> Result<u64, String> {
+    match std::env::var(ALLOC_TRACE_ENV) {
+        Err(std::env::VarError::NotPresent) => Ok(0),
+        Ok(v) => v.trim().parse().map_err(|_| {
+            format!("${ALLOC_TRACE_ENV} = {v:?}: expected a count of operations to trace, e.g. 3")
+        }),
+        Err(e) => Err(format!("${ALLOC_TRACE_ENV}: {e}")),
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -115,6 +129,7 @@ fn exit(code: u8) -> impl Fn(String) -> Exit {
 }
 
 fn run(cli: Cli) -> Result<(), Exit> {
+    let traces = alloc_traces().map_err(exit(2))?;
     let cfg = config_from(&cli).map_err(exit(2))?;
     let learned = load_learned(&cfg).map_err(exit(2))?;
     if cli.calibrate {
@@ -130,7 +145,10 @@ fn run(cli: Cli) -> Result<(), Exit> {
     // Before any port exists: a second daemon must not publish a single command.
     let _instance = gaitd_service::instance::acquire("gaitd", &prefix).map_err(|e| Exit(4, e.to_string()))?;
     let ipc = gaitd_ipc::Ipc::new(&prefix, "gaitd").map_err(|e| Exit(3, e.to_string()))?;
-    let host_cfg: HostConfig = cfg.host_config(cli.record.clone());
+    let host_cfg = HostConfig {
+        alloc_traces: traces,
+        ..cfg.host_config(cli.record.clone())
+    };
     let mut host =
         Host::new(host_cfg, &ipc, Gaitd::new(cfg.clone(), learned)).map_err(|e| Exit(3, e.to_string()))?;
     // Everything is allocated: lock memory and raise this (the loop's) thread. The supervisor

@@ -71,6 +71,8 @@ pub struct HostConfig {
     pub truth: bool,
     /// Count heap operations from this many ticks after the first state.
     pub alloc_count_after_ticks: u64,
+    /// Print a backtrace for each of the first this many counted operations (a diagnostic).
+    pub alloc_traces: u64,
     /// Record every tick for a replay (lockstep only).
     pub record: Option<PathBuf>,
 }
@@ -365,6 +367,7 @@ impl<C: Controller> Host<C> {
             self.ticks_with_state += 1;
             if self.ticks_with_state >= self.cfg.alloc_count_after_ticks {
                 self.alloc_base = Some(gaitd_rt::alloc::counts());
+                gaitd_rt::alloc::trace_next(self.cfg.alloc_traces);
                 gaitd_rt::alloc::arm(true);
             }
         }

@@ -182,6 +182,7 @@ impl Settings {
             session_stale_ns: gaitd_host::SESSION_TAKEOVER_NS,
             truth: true,
             alloc_count_after_ticks: self.rate_hz as u64,
+            alloc_traces: 0,
             record: None,
         }
     }
