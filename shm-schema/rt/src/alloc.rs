@@ -40,6 +40,7 @@ fn count(counter: &AtomicU64, what: &str, size: usize) {
     arm(false);
     let bt = std::backtrace::Backtrace::force_capture();
     eprintln!("counted {what} of {size} bytes on an armed thread at:\n{bt}");
+    drop(bt);
     arm(true);
 }
 
@@ -122,7 +123,7 @@ mod tests {
     fn a_traced_operation_is_counted_once_and_the_trace_itself_is_not() {
         let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
         arm(true);
-        trace_next(1);
+        trace_next(2);
         let before = counts();
         let v: Vec<u64> = std::hint::black_box(Vec::with_capacity(10));
         let mid = counts();
@@ -131,6 +132,11 @@ mod tests {
         arm(false);
         trace_next(0);
         assert_eq!(mid.0 - before.0, 1, "one allocation, however many the trace made");
-        assert_eq!(after.1 - mid.1, 1, "one free");
+        assert_eq!(after.1 - mid.1, 1, "one free, however many the traces made");
+        assert_eq!(
+            (after.0 - mid.0, mid.1 - before.1),
+            (0, 0),
+            "{before:?} {mid:?} {after:?}"
+        );
     }
 }

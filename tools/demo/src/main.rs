@@ -370,6 +370,22 @@ fn print_timing(telemetry: &[Telemetry], rate_hz: f64) {
             percentile(v, 1.0)
         );
     }
+    println!(
+        "  allocations in loop while the simulator ran: {} (telemetry, at its last state)",
+        allocations_while_peer_up(telemetry)
+    );
+}
+
+/// The loop's allocation count at the first tick that held the simulator's last state. The
+/// daemon's own summary counts to its end, which includes the simulator leaving: iceoryx2
+/// then drops that connection and rebuilds its listener list on the loop thread (about one
+/// allocation and three frees, traced with `GAITD_ALLOC_TRACE`).
+fn allocations_while_peer_up(telemetry: &[Telemetry]) -> u32 {
+    let last_seq = telemetry.iter().map(|t| t.state_seq).max().unwrap_or(0);
+    telemetry
+        .iter()
+        .find(|t| t.state_seq == last_seq)
+        .map_or(0, |t| t.loop_allocations)
 }
 
 /// `--mode stand`: the trunk height over the last `--window` within `--tolerance` of the
@@ -505,5 +521,26 @@ fn circular_mean_offset(tl: &[&Telemetry], i: usize) -> f32 {
         r - 1.0
     } else {
         r
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gaitd_schema::Message;
+
+    #[test]
+    fn the_count_while_the_simulator_ran_stops_at_its_last_state() {
+        let tick = |seq, allocs| Telemetry {
+            state_seq: seq,
+            loop_allocations: allocs,
+            ..Telemetry::empty(0)
+        };
+        // States 1..3, then the simulator leaves: two stale ticks, one of them allocating.
+        let t = [tick(1, 0), tick(2, 0), tick(3, 0), tick(3, 1), tick(3, 1)];
+        assert_eq!(allocations_while_peer_up(&t), 0);
+        let t = [tick(1, 0), tick(2, 2), tick(3, 2), tick(3, 3)];
+        assert_eq!(allocations_while_peer_up(&t), 2);
+        assert_eq!(allocations_while_peer_up(&[]), 0);
     }
 }
