@@ -281,9 +281,11 @@ fn an_inflated_cost_estimate_recovers_instead_of_falling_back_forever() {
     );
     let recovered = outcomes.iter().position(|f| *f == Fallback::None);
     assert!(recovered.is_some(), "never planned again: {:?}", ws.costs());
-    assert!(outcomes[outcomes.len() - 50..]
-        .iter()
-        .all(|f| *f == Fallback::None));
+    // The deadlines are ten plans' worth of wall time: on a shared two-core machine a
+    // preemption can still miss one, so the estimate must stay recovered, not be perfect.
+    let tail = &outcomes[outcomes.len() - 50..];
+    let planned = tail.iter().filter(|f| **f == Fallback::None).count();
+    assert!(planned >= 45, "only {planned} of the last 50 planned: {tail:?}");
 }
 
 #[test]
