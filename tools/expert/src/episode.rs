@@ -227,6 +227,8 @@ pub struct EpisodeResult {
     #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub mean_power_w: f64,
     pub cot: Option<f64>,
+    /// The expert's QP solves and failures; this and the expert's torque figures below are 0
+    /// when the learner reads no labels ([`Learner::reads_labels`]: the MPC did not run).
     pub mpc_solves: u64,
     pub mpc_failures: u64,
     /// RMS over joints and physics substeps of (action-space PD torque − expert torque), both
@@ -235,7 +237,7 @@ pub struct EpisodeResult {
     pub repro_rms_nm: f64,
     #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub torque_rms_nm: f64,
-    /// Fraction of action values at the clip.
+    /// Fraction of the expert's action values (the labels) at the clip.
     #[serde(deserialize_with = "crate::nan_as_null::f64")]
     pub action_clip_frac: f64,
     pub sim_s: f64,
@@ -293,6 +295,12 @@ pub type TickHook<'a> = &'a mut dyn FnMut(&Tick);
 /// label is `tick.action`. Created per episode, so it need not be `Send`.
 pub trait Learner {
     fn act(&mut self, tick: &Tick) -> [f64; NUM_JOINTS];
+    /// Whether `act` reads the expert's label (`tick.action`, `tick.out`'s torques). Without
+    /// a hook and a learner that reads none, the episode runs the expert's clock only, not
+    /// its MPC: the learner's episode is the same, at a fraction of the cost.
+    fn reads_labels(&self) -> bool {
+        true
+    }
 }
 
 impl<F: FnMut(&Tick) -> [f64; NUM_JOINTS]> Learner for F {
@@ -394,6 +402,7 @@ pub fn run_episode_driven(
         gait: spec.gait,
     };
     let mut next_segment = 0;
+    let labels = hook.is_some() || learner.as_ref().is_none_or(|l| l.reads_labels());
     for tick in 0..ticks {
         let t = tick as f64 * dt;
         while next_segment < spec.segments.len() && t >= spec.segments[next_segment].at_s {
@@ -436,10 +445,15 @@ pub fn run_episode_driven(
             }
         }
         let obs = Observation::from_messages(&state, &truth);
-        let out = expert.step(&obs, &cmd);
-        let action = space.from_torque(&obs.q, &obs.dq, &out.tau);
-        clipped += action.iter().filter(|a| a.abs() >= space.clip).count() as u64;
-        actions += NUM_JOINTS as u64;
+        let (out, action) = if labels {
+            let out = expert.step(&obs, &cmd);
+            let action = space.from_torque(&obs.q, &obs.dq, &out.tau);
+            clipped += action.iter().filter(|a| a.abs() >= space.clip).count() as u64;
+            actions += NUM_JOINTS as u64;
+            (out, action)
+        } else {
+            (expert.step_clock(&obs, &cmd), [0.0; NUM_JOINTS])
+        };
         let push = env.push_force();
         let tick_view = |executed| Tick {
             t,
@@ -478,6 +492,10 @@ pub fn run_episode_driven(
             Drive::ActionSpace => env.set_command(&space.command(&executed)),
         }
         for _ in 0..env.substeps() {
+            if !labels {
+                env.step_substep();
+                continue;
+            }
             let (q, dq) = (env.joint_q(), env.joint_dq());
             let pd = space.torque(&action, &q, &dq);
             for (j, (&want, &got)) in out.tau.iter().zip(&pd).enumerate() {

@@ -457,20 +457,9 @@ impl Expert {
 
     /// One control tick.
     pub fn step(&mut self, o: &Observation, c: &Command) -> Output {
-        self.filter_command(c);
-        if self.walking() {
-            self.clock.set_target(c.gait);
-            self.clock.advance(self.dt);
-        } else {
-            self.clock.reset_to(c.gait);
-        }
+        let stance = self.advance_clock(c);
         let b = Body::new(o);
         self.update_setpoint(&b);
-        let stance: [bool; NUM_LEGS] = if self.walking() {
-            self.clock.leg_phases().map(|p| p.is_stance())
-        } else {
-            [true; NUM_LEGS]
-        };
         for (leg, &now) in stance.iter().enumerate() {
             if self.was_stance[leg] && !now {
                 self.lift_off[leg] = b.foot_world(leg);
@@ -499,17 +488,50 @@ impl Expert {
 
         let tau = self.leg_torques(&b, o, &stance);
         self.time += self.dt;
-        let g = *self.clock.gait();
+        self.output(o, tau, stance, solved, self.forces)
+    }
+
+    /// One tick of the command filter and the gait clock only: what a learner that reads no
+    /// label sees of the expert (the clock and gait of its frames), without the MPC. The
+    /// clock and command advance exactly as in `step`; torques and forces are zero.
+    pub fn step_clock(&mut self, o: &Observation, c: &Command) -> Output {
+        let stance = self.advance_clock(c);
+        self.was_stance = stance;
+        self.time += self.dt;
+        self.output(o, [0.0; NUM_JOINTS], stance, false, [[0.0; 3]; NUM_LEGS])
+    }
+
+    fn output(
+        &self,
+        o: &Observation,
+        tau: [f64; NUM_JOINTS],
+        stance: [bool; NUM_LEGS],
+        mpc_solved: bool,
+        forces: [[f64; 3]; NUM_LEGS],
+    ) -> Output {
         Output {
             cmd: torque_command(o, &tau),
             tau,
             stance,
             foot_phase: self.clock.phases_ahead(0.0),
             clock_g: self.clock.g(),
-            gait: g,
+            gait: *self.clock.gait(),
             cmd_filtered: self.cmd,
-            mpc_solved: solved,
-            forces: self.forces,
+            mpc_solved,
+            forces,
+        }
+    }
+
+    /// The command filter and the gait clock of one tick; the legs' stance from the clock.
+    fn advance_clock(&mut self, c: &Command) -> [bool; NUM_LEGS] {
+        self.filter_command(c);
+        if self.walking() {
+            self.clock.set_target(c.gait);
+            self.clock.advance(self.dt);
+            self.clock.leg_phases().map(|p| p.is_stance())
+        } else {
+            self.clock.reset_to(c.gait);
+            [true; NUM_LEGS]
         }
     }
 

@@ -2,7 +2,8 @@
 //! the learning action space, and is deterministic.
 
 use gaitd_expert::episode::{
-    run_episode, run_episode_driven, run_many, Drive, EpisodeSpec, ModelParams, Push, PushClock, Tick,
+    run_episode, run_episode_driven, run_many, Drive, EpisodeSpec, Learner, ModelParams, Push, PushClock,
+    Segment, Tick,
 };
 use gaitd_expert::{ExpertConfig, Gait};
 
@@ -137,4 +138,71 @@ fn the_expert_compensates_the_nominal_damping_on_a_randomised_robot() {
     let r = run_episode(&spec, None).unwrap();
     assert_eq!(spec.expert, expert);
     assert!(!r.fell && (r.mean_vx - 1.0).abs() < 0.2, "{r:?}");
+}
+
+/// A learner that acts on the clock and gait only, as the clone's frames see them.
+struct ClockDriven {
+    labels: bool,
+    seen: Vec<(f64, [f64; 3], f64, [f64; 3])>,
+}
+
+impl Learner for ClockDriven {
+    fn act(&mut self, k: &Tick) -> [f64; 12] {
+        let g = k.out.gait;
+        self.seen
+            .push((k.out.clock_g, g.theta, g.freq_hz, k.out.cmd_filtered));
+        let s = (std::f64::consts::TAU * k.out.clock_g).sin();
+        std::array::from_fn(|j| if j % 3 == 2 { 0.2 * s } else { 0.0 })
+    }
+    fn reads_labels(&self) -> bool {
+        self.labels
+    }
+}
+
+#[test]
+fn a_learner_that_reads_no_labels_sees_the_same_clock_without_the_mpc() {
+    let mut spec = short(Gait::trot(), 0.8);
+    spec.drive = Drive::ActionSpace;
+    spec.window_s = 1.0;
+    // A gait change mid-walk: the clock's smoothing toward the new gait is part of what must match.
+    spec.segments.push(Segment {
+        at_s: spec.expert.stand_s + 0.5,
+        speed: 1.2,
+        yaw_rate: 0.3,
+        gait: Gait::new([0.0, 0.5, 0.0], 2.5),
+    });
+    let run = |labels| {
+        let mut l = ClockDriven {
+            labels,
+            seen: Vec::new(),
+        };
+        let r = run_episode_driven(&spec, None, Some(&mut l)).unwrap();
+        (r, l.seen)
+    };
+    let (with, seen_with) = run(true);
+    let (without, seen_without) = run(false);
+    assert!(
+        with.mpc_solves > 0 && without.mpc_solves == 0,
+        "{with:?} {without:?}"
+    );
+    assert!(seen_with.len() > 300, "{}", seen_with.len());
+    assert_eq!(seen_with, seen_without);
+    let g0 = seen_with.first().unwrap().1;
+    assert!(seen_with.iter().any(|s| s.1 != g0), "the gait never changed");
+    assert_eq!(
+        (
+            with.fell,
+            with.ticks,
+            with.mean_vx,
+            with.vx_err,
+            with.mean_power_w
+        ),
+        (
+            without.fell,
+            without.ticks,
+            without.mean_vx,
+            without.vx_err,
+            without.mean_power_w
+        )
+    );
 }

@@ -97,6 +97,11 @@ impl Learner for Clone {
         let b = self.beta;
         std::array::from_fn(|j| ((1.0 - b) * own[j] + b * k.action[j] as f32) as f64)
     }
+
+    /// The clone alone (β = 0) reads only the expert's clock and gait: its checks skip the MPC.
+    fn reads_labels(&self) -> bool {
+        self.beta > 0.0
+    }
 }
 
 /// The planner model the clone runs in (its policy is all that is used).
