@@ -540,14 +540,8 @@ fn main() -> Result<()> {
         }
         let data = build(&eps, *v);
         let opts = FitOptions {
-            max_epochs: epochs,
-            batch: 512,
-            lr: 1e-3,
-            patience: 3,
-            lr_halving: (epochs / 2).max(2),
-            seed: seed + 100,
-            samples_per_epoch: 150_000,
             weight_decay: v.weight_decay,
+            ..FitOptions::fresh(epochs, seed + 100)
         };
         let start = std::time::Instant::now();
         let res = run(&data, &train, &val, *v, &opts, &est)?;

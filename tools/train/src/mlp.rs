@@ -97,6 +97,23 @@ pub struct FitOptions {
     pub weight_decay: f64,
 }
 
+impl FitOptions {
+    /// The `full` preset's fit of a fresh net (batch 512, AdamW lr 1e-3, 150 000 samples an
+    /// epoch, patience 3, the rate halving every half of the epochs), for the experiments.
+    pub fn fresh(max_epochs: usize, seed: u64) -> FitOptions {
+        FitOptions {
+            max_epochs,
+            batch: 512,
+            lr: 1e-3,
+            patience: 3,
+            lr_halving: (max_epochs / 2).max(2),
+            seed,
+            samples_per_epoch: 150_000,
+            weight_decay: 0.0,
+        }
+    }
+}
+
 /// What one fit did.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Curve {

@@ -393,6 +393,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         &corpus,
         &mut estimator_state,
         &fit_opts(p, p.model_epochs, 1e-3, p.seed + 50),
+        0.0,
         Some(&ck("estimator")),
     )?;
     let estimator = Estimator::new(&estimator_net, &normalisation(&corpus), Kernel::best())?;
@@ -522,7 +523,13 @@ fn dagger_round(
     // The estimator trains on the clone's states too (it reads frames without its own slot),
     // then every frame gets its new estimate, so the policy trains on what it will be given.
     let opts = fit_opts(p, p.dagger_estimator_epochs, 5e-4, p.seed + 50 + r as u64);
-    let (net, _) = roles::train_estimator(&l.corpus, &mut l.estimator_state, &opts, Some(&ck("estimator")))?;
+    let (net, _) = roles::train_estimator(
+        &l.corpus,
+        &mut l.estimator_state,
+        &opts,
+        0.0,
+        Some(&ck("estimator")),
+    )?;
     l.estimator_net = net;
     let estimator = Estimator::new(&l.estimator_net, &normalisation(&l.corpus), Kernel::best())?;
     fill_estimates(&estimator, &mut l.corpus.episodes);

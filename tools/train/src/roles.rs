@@ -480,7 +480,7 @@ fn regress<const K: usize>(
     let (tr, _) = samples;
     let stats = crate::targets::moments(tr.iter().map(|&(e, t)| target(e, t)), 1e-9);
     let net = new_net(&hidden_sizes(cols, hidden, K))?;
-    regress_on(label, &net, stats, samples, cols, input, target, opts, ckpt)
+    regress_on(label, &net, stats, samples, cols, input, target, None, opts, ckpt)
 }
 
 /// [`regress`] on an existing net (trained on from where it is), with the target statistics
@@ -494,6 +494,7 @@ fn regress_on<const K: usize>(
     cols: usize,
     input: &dyn Fn(usize, usize, &mut Vec<f32>),
     target: &dyn Fn(usize, usize) -> [f32; K],
+    noise: Option<&Tensor>,
     opts: &FitOptions,
     ckpt: Option<&Path>,
 ) -> Result<(Network, TermMetrics)> {
@@ -511,7 +512,10 @@ fn regress_on<const K: usize>(
         Ok((tensor(x, idx.len(), cols)?, tensor(y, idx.len(), K)?))
     };
     let curve = fit(label, vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
-        let (x, y) = batch(if val { va } else { tr }, idx)?;
+        let (mut x, y) = batch(if val { va } else { tr }, idx)?;
+        if let (false, Some(n)) = (val, noise) {
+            x = (&x + x.randn_like(0.0, 1.0)?.broadcast_mul(n)?)?;
+        }
         (net.forward(&x)? - y)?.sqr()?.mean_all()
     })?;
     let mut p = Vec::new();
@@ -594,10 +598,13 @@ impl EstimatorNet {
 /// The estimator: the 30-frame history with every `base_lin_vel` slot masked (the planner
 /// crate zeroes those weights, so it never reads its own estimates) → the body-frame linear
 /// velocity (truth) at the history's last tick. Trains (or trains on) on every episode.
+/// `noise`: Gaussian noise (units of each slot's std) on the physical slots of the training
+/// histories, as `train_policy`'s (`results/experiments/estimator-regularisation/`).
 pub fn train_estimator(
     c: &Corpus,
     est: &mut EstimatorNet,
     opts: &FitOptions,
+    noise: f32,
     ckpt: Option<&Path>,
 ) -> Result<(Network, TermMetrics)> {
     let tr = c.samples(&c.train, |_| 0);
@@ -616,6 +623,12 @@ pub fn train_estimator(
     let stats = *est
         .stats
         .get_or_insert_with(|| crate::targets::moments(tr.iter().map(|&(e, t)| target(e, t)), 1e-9));
+    // The velocity slots stay zero: the deployed estimator never reads them.
+    let mut phys = physical_mask();
+    phys[slot::BASE_LIN_VEL].fill(0.0);
+    let mask = (noise > 0.0)
+        .then(|| tensor((0..w).map(|i| phys[i % OBS_DIM] * noise).collect(), 1, w))
+        .transpose()?;
     regress_on(
         "estimator",
         &est.net,
@@ -624,6 +637,7 @@ pub fn train_estimator(
         w,
         &input,
         &target,
+        mask.as_ref(),
         opts,
         ckpt,
     )
