@@ -42,6 +42,20 @@ pub fn physical_mask() -> [f32; OBS_DIM] {
     m
 }
 
+/// The per-column std of training-input noise on a 30-frame history: `noise` on the slots of
+/// `frame` that are 1, none (`None`) when `noise` is 0.
+fn history_noise(frame: [f32; OBS_DIM], noise: f32) -> candle_core::Result<Option<Tensor>> {
+    let w = HISTORY * OBS_DIM;
+    (noise > 0.0)
+        .then(|| tensor((0..w).map(|i| frame[i % OBS_DIM] * noise).collect(), 1, w))
+        .transpose()
+}
+
+/// `x` plus Gaussian noise of the per-column std `std` (a 1 × cols row).
+fn with_noise(x: &Tensor, std: &Tensor) -> candle_core::Result<Tensor> {
+    x + x.randn_like(0.0, 1.0)?.broadcast_mul(std)?
+}
+
 /// Everything the trainers share: episodes, their normalised frames, the split.
 pub struct Corpus {
     pub episodes: Vec<Episode>,
@@ -213,12 +227,11 @@ pub fn train_policy(
         }
         Ok((tensor(x, idx.len(), w)?, tensor(y, idx.len(), ACTION_DIM)?))
     };
-    let phys = physical_mask();
-    let noise_mask = tensor((0..w).map(|i| phys[i % OBS_DIM] * noise).collect(), 1, w)?;
+    let noise_mask = history_noise(physical_mask(), noise)?;
     let curve = fit("policy", vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
         let (mut x, y) = batch(if val { &va } else { &tr }, idx)?;
-        if !val && noise > 0.0 {
-            x = (&x + x.randn_like(0.0, 1.0)?.broadcast_mul(&noise_mask)?)?;
+        if let (false, Some(n)) = (val, &noise_mask) {
+            x = with_noise(&x, n)?;
         }
         (net.forward(&x)? - y)?.sqr()?.mean_all()
     })?;
@@ -514,7 +527,7 @@ fn regress_on<const K: usize>(
     let curve = fit(label, vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
         let (mut x, y) = batch(if val { va } else { tr }, idx)?;
         if let (false, Some(n)) = (val, noise) {
-            x = (&x + x.randn_like(0.0, 1.0)?.broadcast_mul(n)?)?;
+            x = with_noise(&x, n)?;
         }
         (net.forward(&x)? - y)?.sqr()?.mean_all()
     })?;
@@ -626,9 +639,7 @@ pub fn train_estimator(
     // The velocity slots stay zero: the deployed estimator never reads them.
     let mut phys = physical_mask();
     phys[slot::BASE_LIN_VEL].fill(0.0);
-    let mask = (noise > 0.0)
-        .then(|| tensor((0..w).map(|i| phys[i % OBS_DIM] * noise).collect(), 1, w))
-        .transpose()?;
+    let mask = history_noise(phys, noise)?;
     regress_on(
         "estimator",
         &est.net,
