@@ -84,10 +84,14 @@ readiness: setup
 
 # Trains the dreamer from scratch (collect, behaviour cloning, DAgger, dynamics, reward, value,
 # export, report) into a new directory, TRAIN_OUT (default target/train/run-<unix time>); it
-# never touches the committed weights/trained. See tools/train/README.md.
+# never touches the committed weights/trained. See tools/train/README.md. It ends within
+# TRAIN_BUDGET_MIN minutes of its start, the build included: on a slower machine the DAgger
+# rounds stop where one more and the stages after them would not fit (0: every round).
 TRAIN_STAMP := $(shell date +%s)
 TRAIN_OUT ?= target/train/run-$(TRAIN_STAMP)
+TRAIN_BUDGET_MIN ?= 60
 train: setup
 	$(CARGO) build --release -p gaitd-train -p gaitd -p gaitd-sim
-	target/release/gaitd-train run --preset full --out $(TRAIN_OUT)
+	target/release/gaitd-train run --preset full --out $(TRAIN_OUT) \
+	    $(if $(filter-out 0,$(TRAIN_BUDGET_MIN)),--deadline $$(( $(TRAIN_STAMP) + 60 * $(TRAIN_BUDGET_MIN) )))
 	target/release/gaitd-train evaluate --run $(TRAIN_OUT)

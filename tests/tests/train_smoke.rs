@@ -174,3 +174,63 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     daemon.assert_success();
     assert_eq!(daemon.summary_value("ticks"), 1700.0, "{}", daemon.stdout);
 }
+
+/// A run whose deadline has passed (`run --deadline`, how `make train` keeps to its hour) runs
+/// its first DAgger round only, finishes the stages after the rounds and says so; a deadline
+/// no clock can hold is refused.
+#[test]
+fn a_run_past_its_deadline_stops_after_the_first_dagger_round() {
+    let dir = Scratch::new("traindeadline");
+    let preset = Proc::spawn("gaitd-train", &["preset", "smoke"]).wait(Duration::from_secs(60));
+    preset.assert_success();
+    assert!(preset.stdout.contains("dagger_rounds = 1"), "{}", preset.stdout);
+    let file = dir.path("two-rounds.toml");
+    std::fs::write(
+        &file,
+        preset.stdout.replace("dagger_rounds = 1", "dagger_rounds = 2"),
+    )
+    .unwrap();
+    let out = dir.path("run");
+    let (file_s, out_s) = (file.display().to_string(), out.display().to_string());
+    let run = Proc::spawn(
+        "gaitd-train",
+        &["run", "--preset", &file_s, "--out", &out_s, "--deadline", "1"],
+    )
+    .wait(Duration::from_secs(600));
+    run.assert_success();
+    assert!(run.stderr.contains("the deadline has passed"), "{}", run.stderr);
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report/metrics.json")).unwrap()).unwrap();
+    assert_eq!(metrics["deadline"]["rounds_run"], 1, "{metrics}");
+    assert_eq!(metrics["deadline"]["rounds_planned"], 2, "{metrics}");
+    // Round 0 (cloning) and round 1; no second round's data.
+    assert_eq!(metrics["rounds"].as_array().unwrap().len(), 2);
+    assert!(out.join("data/dagger-1/dataset.toml").exists());
+    assert!(!out.join("data/dagger-2").exists());
+    let report = std::fs::read_to_string(out.join("report/metrics.md")).unwrap();
+    assert!(
+        report.contains("1 of the preset's 2 DAgger rounds ran"),
+        "{report}"
+    );
+    gaitd_weights::load(&out.join("weights")).unwrap();
+
+    let bad_out = dir.path("bad").display().to_string();
+    for (deadline, why) in [("18446744073709551615", "not a time"), ("soon", "invalid value")] {
+        let bad = Proc::spawn(
+            "gaitd-train",
+            &[
+                "run",
+                "--preset",
+                "smoke",
+                "--out",
+                &bad_out,
+                "--deadline",
+                deadline,
+            ],
+        )
+        .wait(Duration::from_secs(60));
+        assert_eq!(bad.status.and_then(|s| s.code()), Some(2), "{}", bad.stderr);
+        assert!(bad.stderr.contains(why), "{why}: {}", bad.stderr);
+    }
+    assert!(!dir.path("bad").exists());
+}

@@ -39,6 +39,11 @@ enum Cmd {
         /// Expert configuration (TOML, as gaitd-expert --config).
         #[arg(long)]
         expert_config: Option<PathBuf>,
+        /// Unix seconds by which the run should end (`make train`: an hour after it started,
+        /// the build included): the DAgger rounds after the first stop where one more and the
+        /// stages after them would not fit. The report says how many ran.
+        #[arg(long)]
+        deadline: Option<u64>,
     },
     /// A named preset as TOML, to start a preset file from (`--preset FILE.toml`).
     Preset { name: String },
@@ -231,6 +236,7 @@ fn main() -> ExitCode {
             seed,
             expert_noise,
             expert_config,
+            deadline,
         } => {
             let mut p = match Preset::load(&preset) {
                 Ok(p) => p,
@@ -264,7 +270,20 @@ fn main() -> ExitCode {
                 },
             };
             let out = out.unwrap_or_else(pipeline::default_out);
-            finished(&out, pipeline::run(&out, &p, &expert))
+            let deadline = match deadline {
+                None => None,
+                Some(s) => match std::time::UNIX_EPOCH.checked_add(std::time::Duration::from_secs(s)) {
+                    Some(t) => Some(t),
+                    None => {
+                        eprintln!("gaitd-train: --deadline {s} is not a time this machine can hold");
+                        return ExitCode::from(2);
+                    }
+                },
+            };
+            if deadline.is_some_and(|d| d <= std::time::SystemTime::now()) {
+                eprintln!("gaitd-train: the deadline has passed: one DAgger round only");
+            }
+            finished(&out, pipeline::run(&out, &p, &expert, deadline))
         }
     }
 }

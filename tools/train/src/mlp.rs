@@ -95,6 +95,8 @@ pub struct FitOptions {
     pub samples_per_epoch: usize,
     /// AdamW's decoupled weight decay.
     pub weight_decay: f64,
+    /// No epoch starts after this (a run's deadline); the first always runs.
+    pub stop_at: Option<Instant>,
 }
 
 impl FitOptions {
@@ -110,6 +112,7 @@ impl FitOptions {
             seed,
             samples_per_epoch: 150_000,
             weight_decay: 0.0,
+            stop_at: None,
         }
     }
 }
@@ -128,6 +131,9 @@ pub struct Curve {
     pub epoch_s: Vec<f64>,
     pub samples: usize,
     pub val_samples: usize,
+    /// The fit ended at `FitOptions::stop_at`, before its epochs or its patience ran out.
+    #[serde(default)]
+    pub stopped_at_deadline: bool,
 }
 
 fn snapshot(vars: &VarMap) -> Result<Vec<(String, Tensor)>> {
@@ -246,6 +252,11 @@ pub fn fit(
         if since_best >= opts.patience {
             break;
         }
+        if epoch + 1 < opts.max_epochs && opts.stop_at.is_some_and(|t| Instant::now() >= t) {
+            eprintln!("{label}: stopped at the deadline after {} epochs", epoch + 1);
+            curve.stopped_at_deadline = true;
+            break;
+        }
     }
     restore(vars, &best)?;
     Ok(curve)
@@ -308,6 +319,7 @@ mod tests {
             seed: 1,
             samples_per_epoch: 0,
             weight_decay: 0.0,
+            stop_at: None,
         };
         // Every 8th point is held out.
         let (held, fitted): (Vec<f32>, Vec<f32>) = {
@@ -337,5 +349,20 @@ mod tests {
         .unwrap();
         assert!(curve.best_val < 1e-2, "{curve:?}");
         assert!(curve.val[0] > curve.best_val);
+        assert!(!curve.stopped_at_deadline);
+
+        // Past its deadline a fit runs one epoch and says why it stopped.
+        let late = FitOptions {
+            stop_at: Some(Instant::now()),
+            ..opts
+        };
+        let curve = fit("late", &vars, 8, 0, &late, None, |idx, _| {
+            let x: Vec<f32> = idx.iter().map(|&i| i as f32).collect();
+            let n = x.len();
+            net.forward(&tensor(x, n, 1)?)?.sqr()?.mean_all()
+        })
+        .unwrap();
+        assert_eq!(curve.train.len(), 1);
+        assert!(curve.stopped_at_deadline);
     }
 }

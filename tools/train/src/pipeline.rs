@@ -2,7 +2,7 @@
 //! export → report, into a new directory. Every stage is timed.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
 use gaitd_expert::collect::CollectSize;
@@ -275,6 +275,45 @@ pub struct Metrics {
     /// How many of the rounds refits added (`refit --rounds`), over every refit in the chain.
     #[serde(default)]
     pub rounds_added: usize,
+    /// Set by a run with a deadline (`run --deadline`, as `make train` runs it).
+    #[serde(default)]
+    pub deadline: Option<DeadlineStop>,
+}
+
+/// What a deadline did to a run: the DAgger rounds it ran of the preset's.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DeadlineStop {
+    /// Unix seconds.
+    pub at: u64,
+    pub rounds_run: usize,
+    pub rounds_planned: usize,
+    /// The planner's models whose fits the deadline ended early (dynamics, reward, value).
+    #[serde(default)]
+    pub fits_cut: Vec<String>,
+}
+
+/// The stages after the DAgger rounds (the planner's models, export, report), in rounds of the
+/// last one's time: measured 3.4 and 3.7 in two `full` passes on the Zen 3
+/// (results/make-train/), rounded up for the margin.
+const TAIL_IN_ROUNDS: f64 = 4.0;
+
+/// Whether one more DAgger round and the stages after the rounds fit in the `left_s` seconds
+/// before the deadline, judged by the last round's time.
+fn another_round_fits(left_s: f64, last_round_s: f64) -> bool {
+    left_s >= last_round_s * (1.0 + TAIL_IN_ROUNDS)
+}
+
+/// When each of the planner's models must stop fitting, of the `left_s` seconds before the
+/// deadline: their shares of the stages after the rounds in the `full` pass on the Zen 3
+/// (dynamics 339 s, reward 41, value 15 of 395).
+fn model_fit_ends(now: Instant, left_s: f64) -> [Instant; 3] {
+    [0.85, 0.95, 1.0].map(|share| now + std::time::Duration::from_secs_f64(left_s * share))
+}
+
+fn seconds_left(deadline: SystemTime) -> f64 {
+    deadline
+        .duration_since(SystemTime::now())
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 struct Clock {
@@ -304,6 +343,7 @@ fn fit_opts(p: &Preset, epochs: usize, lr: f64, seed: u64) -> FitOptions {
         seed,
         samples_per_epoch: p.samples_per_epoch,
         weight_decay: 0.0,
+        stop_at: None,
     }
 }
 
@@ -366,7 +406,9 @@ impl Clock {
     }
 }
 
-pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
+/// The whole pipeline into `out`. With a `deadline`, the DAgger rounds after the first stop
+/// where one more and the stages after them would not end before it (the report says so).
+pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig, deadline: Option<SystemTime>) -> Result<Metrics> {
     let (t0, mut clock) = Clock::start(out, "training run")?;
     std::fs::create_dir_all(out.join("checkpoints")).with_context(|| format!("{}", out.display()))?;
 
@@ -453,8 +495,22 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         data,
         rounds,
     };
+    let mut rounds_run = 0;
+    let mut last_round_s = 0.0;
     for r in 1..=p.dagger_rounds {
+        if let Some(at) = deadline {
+            if r > 1 && !another_round_fits(seconds_left(at), last_round_s) {
+                eprintln!(
+                    "deadline: {} of {} DAgger rounds ({last_round_s:.0} s the last; the stages after the rounds take about {TAIL_IN_ROUNDS} rounds' time)",
+                    rounds_run, p.dagger_rounds
+                );
+                break;
+            }
+        }
+        let t = Instant::now();
         dagger_round(out, p, expert, r, &mut l, &check, &mut clock)?;
+        last_round_s = t.elapsed().as_secs_f64();
+        rounds_run = r;
     }
     let so_far = SoFar {
         estimator: estimator_fit,
@@ -462,8 +518,14 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig) -> Result<Metrics> {
         seconds: 0.0,
         refit_of: None,
         rounds_added: 0,
+        deadline: deadline.map(|at| DeadlineStop {
+            at: at.duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs()),
+            rounds_run,
+            rounds_planned: p.dagger_rounds,
+            fits_cut: Vec::new(),
+        }),
     };
-    finish(out, p, l, so_far, &check, clock, t0)
+    finish(out, p, l, so_far, &check, clock, t0, deadline)
 }
 
 /// What the DAgger rounds carry from one round to the next.
@@ -611,10 +673,13 @@ struct SoFar {
     seconds: f64,
     refit_of: Option<String>,
     rounds_added: usize,
+    deadline: Option<DeadlineStop>,
 }
 
 /// The stages after the DAgger rounds, shared by `run` and `refit`: the policy's final fit on
-/// the aggregate, the planner's models on everything, export and report.
+/// the aggregate, the planner's models on everything, export and report. With a `deadline`,
+/// the planner's models stop fitting at their shares of the time left.
+#[allow(clippy::too_many_arguments)]
 fn finish(
     out: &Path,
     p: &Preset,
@@ -623,6 +688,7 @@ fn finish(
     check: &Check,
     mut clock: Clock,
     t0: Instant,
+    deadline: Option<SystemTime>,
 ) -> Result<Metrics> {
     let Learning {
         corpus,
@@ -674,21 +740,37 @@ fn finish(
     let horizon_cut = (0.01f32.ln() / p.gamma.ln()).ceil() as usize;
     let ret = targets::returns(&corpus.episodes, &scales, p.gamma, &fall_reward, horizon_cut);
     let opts = fit_opts(p, p.model_epochs, 1e-3, p.seed + 100);
+    let ends = deadline.map(|d| model_fit_ends(Instant::now(), seconds_left(d)));
+    let until = |i: usize| FitOptions {
+        stop_at: ends.map(|e| e[i]),
+        ..opts
+    };
     // Scored as the planner rolls out: the estimator fills the rolled-out velocity.
     let estimator = Estimator::new(&estimator_net, &normalisation(corpus), Kernel::best())?;
     let (dynamics, dm) = roles::train_dynamics(
         corpus,
         &p.hidden,
         p.horizon,
-        &opts,
+        &until(0),
         Some(&ck("dynamics")),
         Some(&estimator),
     )?;
     clock.lap("dynamics");
-    let (reward, rm) = roles::train_reward(corpus, &ret, &p.hidden, &opts, Some(&ck("reward")))?;
+    let (reward, rm) = roles::train_reward(corpus, &ret, &p.hidden, &until(1), Some(&ck("reward")))?;
     clock.lap("reward");
-    let (value, vm) = roles::train_value(corpus, &ret, &p.hidden, &opts, Some(&ck("value")))?;
+    let (value, vm) = roles::train_value(corpus, &ret, &p.hidden, &until(2), Some(&ck("value")))?;
     clock.lap("value");
+    if let Some(d) = so_far.deadline.as_mut().filter(|_| deadline.is_some()) {
+        for (name, c) in [
+            ("dynamics", &dm.curve),
+            ("reward", &rm.curve),
+            ("value", &vm.curve),
+        ] {
+            if c.stopped_at_deadline {
+                d.fits_cut.push(name.into());
+            }
+        }
+    }
 
     // 7. Export and report.
     let (final_r2, final_rmse) = roles::estimate_error(corpus);
@@ -709,6 +791,7 @@ fn finish(
         total_s: 0.0,
         refit_of: so_far.refit_of,
         rounds_added: so_far.rounds_added,
+        deadline: so_far.deadline,
     };
     let weights = out.join("weights");
     crate::export::write(
@@ -836,8 +919,10 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
             }
         }),
         rounds_added: old.rounds_added + more_rounds,
+        // The run's rounds, as its deadline left them.
+        deadline: old.deadline,
     };
-    let m = finish(&partial, p, l, so_far, &check, clock, t0)?;
+    let m = finish(&partial, p, l, so_far, &check, clock, t0, None)?;
     std::fs::rename(&partial, out).with_context(|| format!("{} → {}", partial.display(), out.display()))?;
     Ok(m)
 }
@@ -884,6 +969,25 @@ pub fn default_out() -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_round_starts_only_if_it_and_the_stages_after_it_fit() {
+        // 100 s rounds: the round and about four rounds' worth of the planner's models.
+        assert!(another_round_fits(500.0, 100.0));
+        assert!(!another_round_fits(499.0, 100.0));
+        assert!(!another_round_fits(0.0, 1.0));
+        assert!(another_round_fits(0.0, 0.0));
+        // A deadline already passed leaves no time, never a negative one.
+        assert_eq!(seconds_left(UNIX_EPOCH), 0.0);
+        let hour = SystemTime::now() + std::time::Duration::from_secs(3600);
+        assert!((seconds_left(hour) - 3600.0).abs() < 60.0);
+        // The planner's models share what is left in order, the last ending at the deadline.
+        let now = Instant::now();
+        let [d, r, v] = model_fit_ends(now, 100.0);
+        assert!(now < d && d < r && r < v);
+        assert_eq!(v - now, std::time::Duration::from_secs(100));
+        assert_eq!(model_fit_ends(now, 0.0), [now; 3]);
+    }
 
     #[test]
     fn a_preset_file_round_trips_and_bad_fields_are_named() {

@@ -56,6 +56,25 @@ pub fn markdown(m: &Metrics) -> String {
             }
         );
     }
+    if let Some(d) = &m.deadline {
+        let _ = writeln!(
+            s,
+            "Deadline (`--deadline {}`, unix s): {} of the preset's {} DAgger rounds ran; {}.{}\n",
+            d.at,
+            d.rounds_run,
+            d.rounds_planned,
+            if d.rounds_run < d.rounds_planned {
+                "one more and the stages after the rounds would not have ended before it"
+            } else {
+                "every round fitted"
+            },
+            if d.fits_cut.is_empty() {
+                String::new()
+            } else {
+                format!(" It ended the fits of {} early.", d.fits_cut.join(", "))
+            }
+        );
+    }
     s.push_str("## Data\n\n| source | episodes | ticks | falls |\n|---|---|---|---|\n");
     for d in &m.data {
         let _ = writeln!(s, "| {} | {} | {} | {} |", d.source, d.episodes, d.ticks, d.falls);
