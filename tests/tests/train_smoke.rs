@@ -203,8 +203,11 @@ fn a_run_past_its_deadline_stops_after_the_first_dagger_round() {
         serde_json::from_str(&std::fs::read_to_string(out.join("report/metrics.json")).unwrap()).unwrap();
     assert_eq!(metrics["deadline"]["rounds_run"], 1, "{metrics}");
     assert_eq!(metrics["deadline"]["rounds_planned"], 2, "{metrics}");
-    // Round 0 (cloning) and round 1; no second round's data.
-    assert_eq!(metrics["rounds"].as_array().unwrap().len(), 2);
+    // Round 0 (cloning) and round 1 (then the preset's final fit); no second round's data.
+    let rounds = metrics["rounds"].as_array().unwrap();
+    let dagger: Vec<_> = rounds.iter().filter(|r| r["final_fit"] == false).collect();
+    assert_eq!(dagger.len(), 2, "{metrics}");
+    assert_eq!(dagger[1]["round"], 1);
     assert!(out.join("data/dagger-1/dataset.toml").exists());
     assert!(!out.join("data/dagger-2").exists());
     let report = std::fs::read_to_string(out.join("report/metrics.md")).unwrap();
