@@ -495,14 +495,14 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig, deadline: Option<Syste
         data,
         rounds,
     };
-    let mut rounds_run = 0;
     let mut last_round_s = 0.0;
     for r in 1..=p.dagger_rounds {
         if let Some(at) = deadline {
             if r > 1 && !another_round_fits(seconds_left(at), last_round_s) {
                 eprintln!(
                     "deadline: {} of {} DAgger rounds ({last_round_s:.0} s the last; the stages after the rounds take about {TAIL_IN_ROUNDS} rounds' time)",
-                    rounds_run, p.dagger_rounds
+                    r - 1,
+                    p.dagger_rounds
                 );
                 break;
             }
@@ -510,8 +510,9 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig, deadline: Option<Syste
         let t = Instant::now();
         dagger_round(out, p, expert, r, &mut l, &check, &mut clock)?;
         last_round_s = t.elapsed().as_secs_f64();
-        rounds_run = r;
     }
+    // Round 0 is the cloning; every other entry so far is a DAgger round that ran.
+    let rounds_run = l.rounds.len() - 1;
     let so_far = SoFar {
         estimator: estimator_fit,
         stages: Vec::new(),
