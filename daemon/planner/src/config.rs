@@ -155,7 +155,8 @@ planner_parameters! {
     chunk_rows: usize = 0,
     /// A piece of a plan starts only if this many times its cost estimate still fits before
     /// the deadline: it may run that much slower than usual (a busy host, cold caches) and
-    /// still end in time. The pieces are small, so the reserve is a few tenths of a ms.
+    /// still end in time. A chunk of rows that does not fit whole is cut to the rows that do,
+    /// so on a slow machine a big last piece (the value) does not give the plan up.
     /// (`make bench`, "deadline overrun": with [D]'s 1.5 a slowed core made 3 % of the plans
     /// cut by their deadline end more than 0.3 ms late; with 4, none of 600.)
     deadline_safety: f32 = 4.0,

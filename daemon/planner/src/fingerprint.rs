@@ -157,8 +157,13 @@ fn fingerprint(d: &Dreamer) -> Vec<Scenario> {
     let paper = PlannerConfig::paper;
     let realtime = PlannerConfig::realtime;
     let threads = |threads, c: PlannerConfig| PlannerConfig { threads, ..c };
-    // Simulated deadlines: a fixed chunk, so the cuts do not depend on the kernel's row tile.
-    let cut = |c: PlannerConfig| PlannerConfig { chunk_rows: 16, ..c };
+    // Simulated deadlines: a fixed chunk and one kernel (every kernel gives the same bits), so
+    // the cuts, and a chunk cut to whole row tiles, do not depend on the machine's kernel.
+    let cut = |c: PlannerConfig| PlannerConfig {
+        chunk_rows: 16,
+        kernel: "glam".into(),
+        ..c
+    };
     vec![
         ("paper K=1", scenario(d, paper(), 40, Clock::Real)),
         ("paper K=2", scenario(d, threads(2, paper()), 40, Clock::Real)),
@@ -213,8 +218,8 @@ fn fingerprint_of_random_weights() {
         0x2c9fbbd89960455b,
         0x665b87d12cbdbdb9,
         0x662cce6e4925444f,
-        0x0c3d7658934b01f6,
-        0x47e53834a6a434a1,
+        0xf0b330c9eef1e152,
+        0x133419e5efcde508,
     ];
     check("random", &fingerprint(&d), &want);
 }
@@ -228,8 +233,8 @@ fn fingerprint_of_trained_weights() {
         0x0f954a8535b1b07b,
         0xd633a58756335136,
         0x19d8f8c4243966a6,
-        0x7bce6e1791a4c679,
-        0xb957209ab6e2fd04,
+        0xc287750779150e20,
+        0x42771dd857623909,
     ];
     check("trained", &fingerprint(&trained()), &want);
 }

@@ -350,6 +350,39 @@ fn would_miss(safety: f32, mean: &mut f64, units: usize, now_ns: u64, deadline_n
     miss
 }
 
+/// How many of up to `max_rows` rows, costing `mean` each, started at `now_ns`, fit before
+/// `deadline_ns` with `safety` times their estimate (all of them without a deadline or an
+/// estimate); 0 refuses, as [`would_miss`] does. When the whole chunk does not fit it is cut
+/// to the whole row tiles (`tile` rows, which cost the kernel as much as one row) that do,
+/// each with its reserve: a slowed piece still ends in time, and a tight machine still
+/// finishes its plan instead of giving it up at its largest piece.
+fn rows_that_fit(
+    safety: f32,
+    mean: &mut f64,
+    max_rows: usize,
+    tile: usize,
+    now_ns: u64,
+    deadline_ns: u64,
+) -> usize {
+    if deadline_ns == 0 {
+        return max_rows;
+    }
+    let left = deadline_ns as f64 - now_ns as f64;
+    let per_row = safety as f64 * *mean;
+    let n = if left < 0.0 {
+        0
+    } else if per_row * max_rows as f64 <= left {
+        max_rows
+    } else {
+        let tile = tile.max(1);
+        ((left / (per_row * tile as f64)).floor() as usize * tile).min(max_rows)
+    };
+    if n == 0 {
+        *mean *= 0.99;
+    }
+    n
+}
+
 impl Workspace {
     /// The current cost estimates.
     pub fn costs(&self) -> Costs {
@@ -1310,12 +1343,13 @@ impl Model {
         first: usize,
     ) -> bool {
         let (rows, h) = (returns.len(), self.cfg.horizon);
-        let safety = self.cfg.deadline_safety;
+        let (safety, tile) = (self.cfg.deadline_safety, self.kernel.row_tile());
         let mut b = 0;
         while b < rows {
-            let e = (b + self.chunk_rows).min(rows);
             let t = (sh.clock)();
-            if would_miss(safety, &mut lane.sample_row_ns, e - b, t, sh.deadline) {
+            let chunk = self.chunk_rows.min(rows - b);
+            let e = b + rows_that_fit(safety, &mut lane.sample_row_ns, chunk, tile, t, sh.deadline);
+            if e == b {
                 return false;
             }
             for j in b..e {
@@ -1334,9 +1368,10 @@ impl Model {
         for k in 0..h {
             let mut b = 0;
             while b < rows {
-                let e = (b + self.chunk_rows).min(rows);
                 let t = (sh.clock)();
-                if would_miss(safety, &mut lane.rollout_row_ns, e - b, t, sh.deadline) {
+                let chunk = self.chunk_rows.min(rows - b);
+                let e = b + rows_that_fit(safety, &mut lane.rollout_row_ns, chunk, tile, t, sh.deadline);
+                if e == b {
                     return false;
                 }
                 self.prepare(lane, sh, xs, b..e, k);
@@ -1529,11 +1564,20 @@ impl Model {
     fn terminal(&self, lane: &mut Lane, sh: &Shared, returns: &mut [f32], rows: usize) -> bool {
         let c = &self.cfg;
         let discount = self.discount[self.cfg.horizon];
+        let tile = self.kernel.row_tile();
         let mut b = 0;
         while b < rows {
-            let e = (b + self.chunk_rows).min(rows);
             let t = (sh.clock)();
-            if would_miss(c.deadline_safety, &mut lane.value_row_ns, e - b, t, sh.deadline) {
+            let chunk = self.chunk_rows.min(rows - b);
+            let e = b + rows_that_fit(
+                c.deadline_safety,
+                &mut lane.value_row_ns,
+                chunk,
+                tile,
+                t,
+                sh.deadline,
+            );
+            if e == b {
                 return false;
             }
             self.terminal_frames(lane, sh, b..e);
@@ -1687,6 +1731,33 @@ impl Model {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn near_the_deadline_a_chunk_shrinks_to_the_row_tiles_that_fit() {
+        let mut mean = 10.0;
+        // No deadline, or no estimate yet: the whole chunk.
+        assert_eq!(rows_that_fit(4.0, &mut mean, 48, 6, 1000, 0), 48);
+        let mut unknown = 0.0;
+        assert_eq!(rows_that_fit(4.0, &mut unknown, 48, 6, 1000, 2000), 48);
+        // 400 ns left at 4 × 10 ns a row: a whole chunk of 8 fits; of 48, one tile of 6 (two
+        // would need 480 ns).
+        assert_eq!(rows_that_fit(4.0, &mut mean, 8, 6, 1600, 2000), 8);
+        assert_eq!(rows_that_fit(4.0, &mut mean, 48, 6, 1600, 2000), 6);
+        assert_eq!(rows_that_fit(4.0, &mut mean, 48, 1, 1600, 2000), 10);
+        assert_eq!(rows_that_fit(4.0, &mut mean, 48, 6, 1000, 2000), 24);
+        assert_eq!(mean, 10.0, "a chunk that runs keeps its estimate");
+        // Not one tile fits: refused, the estimate lowered so that an inflated one recovers.
+        assert_eq!(rows_that_fit(4.0, &mut mean, 48, 6, 1800, 2000), 0);
+        assert!(mean < 10.0);
+        let mut mean = 10.0;
+        assert_eq!(
+            rows_that_fit(4.0, &mut mean, 48, 6, 2100, 2000),
+            0,
+            "past the deadline"
+        );
+        let mut unknown = 0.0;
+        assert_eq!(rows_that_fit(4.0, &mut unknown, 48, 6, 2100, 2000), 0);
+    }
 
     /// A model on random weights with a 33-frame real history pushed, the last 30 frames of
     /// it normalised as an unfactored network reads them, and the current observation.

@@ -195,6 +195,20 @@ fn reads_of_one_plan_with(
     deadline_ns: u64,
     deadline_safety: f32,
 ) -> (u64, gaitd_planner::PlanOutput) {
+    let (model, mut ws, o) = counted_model(chunk_rows, deadline_safety);
+    READS.with(|r| r.set(0));
+    let mut inp = input(&o);
+    inp.deadline_ns = deadline_ns;
+    let out = model.plan(&mut ws, &inp);
+    (READS.with(|r| r.get()), out)
+}
+
+/// One iteration of `small` on little random networks, on the counting clock, one
+/// observation pushed.
+fn counted_model(
+    chunk_rows: usize,
+    deadline_safety: f32,
+) -> (Model, gaitd_planner::Workspace, [f32; OBS_DIM]) {
     let d = gaitd_weights::random(4, &[32, 16]).unwrap();
     let cfg = PlannerConfig {
         iterations: 1,
@@ -207,11 +221,7 @@ fn reads_of_one_plan_with(
     ws.set_clock(counting_clock);
     let mut o = observation();
     model.push_observation(&mut ws, &mut o);
-    READS.with(|r| r.set(0));
-    let mut inp = input(&o);
-    inp.deadline_ns = deadline_ns;
-    let out = model.plan(&mut ws, &inp);
-    (READS.with(|r| r.get()), out)
+    (model, ws, o)
 }
 
 #[test]
@@ -250,6 +260,36 @@ fn a_plan_stops_at_the_first_check_after_its_deadline() {
 }
 
 #[test]
+fn a_last_chunk_whose_reserve_does_not_fit_whole_runs_in_smaller_chunks() {
+    // The value of 64 rows at 1 µs a row asks for a 256 µs reserve in one chunk; the plan's
+    // deadline leaves about 100 µs after its rollouts. Cut into the rows that fit, with the
+    // reserve kept for each, the plan still finishes (and takes more checks than whole).
+    let (model, mut ws, mut o) = counted_model(64, PlannerConfig::paper().deadline_safety);
+    READS.with(|r| r.set(0));
+    let free = model.plan(&mut ws, &input(&o));
+    let reads_free = READS.with(|r| r.get());
+    assert_eq!(free.fallback, Fallback::None);
+    let costs = ws.costs();
+    ws.seed_costs(gaitd_planner::Costs {
+        value_row_ns: 1000.0,
+        ..costs
+    });
+    model.push_observation(&mut ws, &mut o);
+    READS.with(|r| r.set(0));
+    let mut inp = input(&o);
+    inp.deadline_ns = (reads_free + 100) * 1000;
+    let tight = model.plan(&mut ws, &inp);
+    let reads_tight = READS.with(|r| r.get());
+    assert_eq!(tight.fallback, Fallback::None, "{tight:?}");
+    assert_eq!(tight.iterations, 1);
+    assert!(tight.slack_ns >= 0, "{} ns late", -tight.slack_ns);
+    assert!(
+        reads_tight > reads_free,
+        "{reads_tight} reads against {reads_free}: one chunk"
+    );
+}
+
+#[test]
 fn an_inflated_cost_estimate_recovers_instead_of_falling_back_forever() {
     let d = gaitd_weights::random(6, &[64, 32]).unwrap();
     let model = Model::new(&d, small()).unwrap();
@@ -258,20 +298,23 @@ fn an_inflated_cost_estimate_recovers_instead_of_falling_back_forever() {
     model.push_observation(&mut ws, &mut o);
     model.plan(&mut ws, &input(&o));
     let real = ws.costs();
-    // As if the machine had been 200× slower for a while.
+    // Ten times what the plan really needs.
+    let budget = 10 * (real.warm_step_ns * 4.0 + real.rollout_row_ns * 64.0 * 4.0 * 3.0) as u64;
+    // As if the machine had been so slow for a while that one row tile of a rollout step or
+    // of the value, with its reserve, would take 1.5 deadlines.
+    let tile = model.kernel().row_tile() as f64;
+    let inflated = 1.5 * budget as f64 / (PlannerConfig::paper().deadline_safety as f64 * tile);
     ws.seed_costs(gaitd_planner::Costs {
         warm_step_ns: real.warm_step_ns,
         sample_row_ns: real.sample_row_ns,
-        rollout_row_ns: 200.0 * real.rollout_row_ns,
-        value_row_ns: 200.0 * real.value_row_ns,
+        rollout_row_ns: inflated.max(real.rollout_row_ns),
+        value_row_ns: inflated.max(real.value_row_ns),
     });
     let mut outcomes = Vec::new();
     for _ in 0..300 {
         model.push_observation(&mut ws, &mut o);
         let mut inp = input(&o);
-        // Ten times what the plan really needs.
-        inp.deadline_ns = gaitd_rt::monotonic_ns()
-            + 10 * (real.warm_step_ns * 4.0 + real.rollout_row_ns * 64.0 * 4.0 * 3.0) as u64;
+        inp.deadline_ns = gaitd_rt::monotonic_ns() + budget;
         outcomes.push(model.plan(&mut ws, &inp).fallback);
     }
     assert_eq!(
