@@ -52,9 +52,21 @@ fn every_readiness_check_passes_against_the_real_processes() {
     // SCHED_FIFO 99 sees it too), so such misses are not counted and a few more are allowed.
     // The strict rule (0 misses) is the default of the tool and of its real runs. A 3 s WALK
     // half leaves room for one stale-state recovery (a 1.5 s rise) if the simulator stalls.
+    // For the same reason the planner plans with small random networks: on the slowest CPUs
+    // this project meets (an AMD EPYC family 23 core), the paper's shapes take about 2.4 ms
+    // a tick at the smallest budget (`gaitd --calibrate`), past what a 330 Hz tick leaves,
+    // and every plan falls back, which the suite reports and this test is not about.
     let (o, report) = readiness(
         &dir.path("report"),
-        &["--sustain-secs", "6", "--excuse-stalls", "--allow-missed", "10"],
+        &[
+            "--sustain-secs",
+            "6",
+            "--excuse-stalls",
+            "--allow-missed",
+            "10",
+            "--weights-hidden",
+            "64,32",
+        ],
     );
     let report = report.unwrap_or_else(|| panic!("no JSON report: {o:?}"));
     assert_eq!(code(&o), Some(0), "{}\n{}", o.stdout, o.stderr);
@@ -131,6 +143,9 @@ fn usage_and_set_up_problems_are_exit_2() {
     let (o, _) = readiness(&dir.path("a"), &["--only", "no_such_check"]);
     assert_eq!(code(&o), Some(2), "{o:?}");
     assert!(o.stderr.contains("unknown check 'no_such_check'"), "{}", o.stderr);
+    let (o, _) = readiness(&dir.path("c"), &["--weights-hidden", "64,0"]);
+    assert_eq!(code(&o), Some(2), "{o:?}");
+    assert!(o.stderr.contains("--weights-hidden"), "{}", o.stderr);
 
     let empty = dir.path("empty-bin");
     std::fs::create_dir_all(&empty).unwrap();

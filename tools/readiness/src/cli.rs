@@ -121,6 +121,11 @@ pub struct Cli {
     /// exercises the daemon's torque clamp.
     #[arg(long, value_name = "KP", default_value_t = 150.0)]
     pub weights_kp: f32,
+    /// Hidden layer sizes of the random weights the suite writes (without --weights),
+    /// comma-separated. The paper's by default; smaller ones check the suite and the
+    /// processes on a machine too slow to plan with the paper's networks at the rate.
+    #[arg(long, value_name = "SIZES", value_delimiter = ',', default_values_t = gaitd_weights::PAPER_HIDDEN)]
+    pub weights_hidden: Vec<usize>,
     /// One extra argument for every gaitd the suite starts (repeat it: `--daemon-arg --config
     /// --daemon-arg FILE`).
     #[arg(long = "daemon-arg", value_name = "ARG", allow_hyphen_values = true)]
@@ -234,6 +239,12 @@ pub fn validate(cli: &Cli) -> Result<()> {
             cli.weights_kp
         );
     }
+    if cli.weights_hidden.is_empty() || cli.weights_hidden.iter().any(|&h| !(1..=4096).contains(&h)) {
+        bail!(
+            "--weights-hidden must be one or more sizes in 1..=4096, got {:?}",
+            cli.weights_hidden
+        );
+    }
     if let Some(p) = cli.rt_priority {
         if !(3..=98).contains(&p) {
             bail!("--rt-priority must be in 3..=98 (simulator and observer run below it), got {p}");
@@ -268,6 +279,7 @@ mod tests {
         assert_eq!(c.sustain_secs, 10.0);
         assert_eq!(c.rate_hz, 330.0);
         assert_eq!(c.allow_missed, 0);
+        assert_eq!(c.weights_hidden, [256, 128]);
         assert!(!c.excuse_stalls);
         assert!(c.daemon_args.is_empty() && c.weights.is_none() && c.prefix.is_none());
         validate(&c).unwrap();
@@ -316,6 +328,11 @@ mod tests {
         assert!(validate(&parse(&["--rt-priority", "99"])).is_err());
         assert!(validate(&parse(&["--weights-kp", "0"])).is_err());
         assert!(validate(&parse(&["--weights-kp", "600"])).is_err());
+        assert!(validate(&parse(&["--weights-hidden", "64,0"])).is_err());
+        assert!(validate(&parse(&["--weights-hidden", "5000"])).is_err());
+        assert!(Cli::try_parse_from(["gaitd-readiness", "--weights-hidden", "64,x"]).is_err());
+        assert_eq!(parse(&["--weights-hidden", "64,32"]).weights_hidden, [64, 32]);
+        validate(&parse(&["--weights-hidden", "64,32"])).unwrap();
         assert!(validate(&parse(&["--daemon-cpu", "x"])).is_err());
         assert!(Cli::try_parse_from(["gaitd-readiness", "--mode", "walk"]).is_err());
         assert!(Cli::try_parse_from(["gaitd-readiness", "--bogus"]).is_err());

@@ -53,6 +53,7 @@ pub struct Settings {
     pub allow_missed: u64,
     pub excuse_stalls: bool,
     pub weights_kp: f32,
+    pub weights_hidden: Vec<usize>,
     pub daemon_cpus: Option<Vec<usize>>,
     pub sim_cpus: Option<Vec<usize>>,
     pub rt_priority: Option<i32>,
@@ -90,6 +91,7 @@ impl Settings {
             allow_missed: cli.allow_missed,
             excuse_stalls: cli.excuse_stalls,
             weights_kp: cli.weights_kp,
+            weights_hidden: cli.weights_hidden.clone(),
             daemon_cpus: cli.daemon_cpu.as_deref().map(parse_cpus).transpose()?,
             sim_cpus: cli.sim_cpu.as_deref().map(parse_cpus).transpose()?,
             rt_priority: cli.rt_priority,
@@ -436,14 +438,14 @@ impl Suite {
     }
 }
 
-/// Writes random weights (gaitd-weights' generator, seed 1, the paper's shapes) with servo
+/// Writes random weights (gaitd-weights' generator, seed 1, hidden sizes `hidden`) with servo
 /// gain `kp` into the report directory.
-fn random_weights(out: &Path, kp: f32) -> Result<PathBuf> {
+fn random_weights(out: &Path, kp: f32, hidden: &[usize]) -> Result<PathBuf> {
     let dir = out.join("weights-random");
     if dir.join("manifest.toml").exists() {
         std::fs::remove_dir_all(&dir).with_context(|| format!("removing old {}", dir.display()))?;
     }
-    let mut d = gaitd_weights::random(1, &gaitd_weights::PAPER_HIDDEN).context("random weights")?;
+    let mut d = gaitd_weights::random(1, hidden).context("random weights")?;
     d.manifest.control.kp = kp;
     gaitd_weights::write(&dir, &d.manifest, &d.networks())
         .with_context(|| format!("writing random weights to {}", dir.display()))?;
@@ -463,7 +465,7 @@ fn setup(cfg: Settings, interrupted: Arc<AtomicBool>) -> Result<Suite> {
     std::fs::create_dir_all(&cfg.logs_dir).with_context(|| format!("creating {}", cfg.logs_dir.display()))?;
     let mut cfg = cfg;
     if cfg.learned() && cfg.weights.is_none() {
-        cfg.weights = Some(random_weights(&cfg.out_dir, cfg.weights_kp)?);
+        cfg.weights = Some(random_weights(&cfg.out_dir, cfg.weights_kp, &cfg.weights_hidden)?);
     }
     let probe = StallProbe::start();
     // Every port of the suite exists before the simulator and the daemon start: the daemon's
@@ -666,7 +668,16 @@ fn settings_rows(cfg: &Settings) -> Vec<(String, String)> {
             match &cfg.weights {
                 Some(w) => w.display().to_string(),
                 None if cfg.learned() => {
-                    format!("random (seed 1, paper shapes), servo kp {}", cfg.weights_kp)
+                    format!(
+                        "random (seed 1, hidden {:?}{}), servo kp {}",
+                        cfg.weights_hidden,
+                        if cfg.weights_hidden == gaitd_weights::PAPER_HIDDEN {
+                            ", the paper's"
+                        } else {
+                            ""
+                        },
+                        cfg.weights_kp
+                    )
                 }
                 None => "none".into(),
             },
