@@ -353,8 +353,8 @@ fn would_miss(safety: f32, mean: &mut f64, units: usize, now_ns: u64, deadline_n
 /// How many of up to `max_rows` rows, costing `mean` each, started at `now_ns`, fit before
 /// `deadline_ns` with `safety` times their estimate (all of them without a deadline or an
 /// estimate); 0 refuses, as [`would_miss`] does. When the whole chunk does not fit it is cut
-/// to the whole row tiles (`tile` rows, which cost the kernel as much as one row) that do,
-/// each with its reserve: a slowed piece still ends in time, and a tight machine still
+/// to the whole row tiles (`tile` rows: a part of a tile costs the kernel as much as a whole
+/// one) that do, each with its reserve: a slowed piece still ends in time, and a tight machine still
 /// finishes its plan instead of giving it up at its largest piece.
 fn rows_that_fit(
     safety: f32,
