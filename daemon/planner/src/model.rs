@@ -786,6 +786,20 @@ impl Model {
         &self.cfg
     }
 
+    /// The end of the chunk that starts at row `b` of `rows` at `now_ns`: at most
+    /// `chunk_rows` rows, fewer when they do not fit ([`rows_that_fit`]); `b` itself when not one tile does.
+    fn chunk_end(&self, mean: &mut f64, b: usize, rows: usize, now_ns: u64, deadline_ns: u64) -> usize {
+        let max = self.chunk_rows.min(rows - b);
+        b + rows_that_fit(
+            self.cfg.deadline_safety,
+            mean,
+            max,
+            self.kernel.row_tile(),
+            now_ns,
+            deadline_ns,
+        )
+    }
+
     /// Rows of a rollout chunk: the most work between two deadline checks.
     pub fn chunk_rows(&self) -> usize {
         self.chunk_rows
@@ -1343,12 +1357,10 @@ impl Model {
         first: usize,
     ) -> bool {
         let (rows, h) = (returns.len(), self.cfg.horizon);
-        let (safety, tile) = (self.cfg.deadline_safety, self.kernel.row_tile());
         let mut b = 0;
         while b < rows {
             let t = (sh.clock)();
-            let chunk = self.chunk_rows.min(rows - b);
-            let e = b + rows_that_fit(safety, &mut lane.sample_row_ns, chunk, tile, t, sh.deadline);
+            let e = self.chunk_end(&mut lane.sample_row_ns, b, rows, t, sh.deadline);
             if e == b {
                 return false;
             }
@@ -1369,8 +1381,7 @@ impl Model {
             let mut b = 0;
             while b < rows {
                 let t = (sh.clock)();
-                let chunk = self.chunk_rows.min(rows - b);
-                let e = b + rows_that_fit(safety, &mut lane.rollout_row_ns, chunk, tile, t, sh.deadline);
+                let e = self.chunk_end(&mut lane.rollout_row_ns, b, rows, t, sh.deadline);
                 if e == b {
                     return false;
                 }
@@ -1564,19 +1575,10 @@ impl Model {
     fn terminal(&self, lane: &mut Lane, sh: &Shared, returns: &mut [f32], rows: usize) -> bool {
         let c = &self.cfg;
         let discount = self.discount[self.cfg.horizon];
-        let tile = self.kernel.row_tile();
         let mut b = 0;
         while b < rows {
             let t = (sh.clock)();
-            let chunk = self.chunk_rows.min(rows - b);
-            let e = b + rows_that_fit(
-                c.deadline_safety,
-                &mut lane.value_row_ns,
-                chunk,
-                tile,
-                t,
-                sh.deadline,
-            );
+            let e = self.chunk_end(&mut lane.value_row_ns, b, rows, t, sh.deadline);
             if e == b {
                 return false;
             }
