@@ -167,6 +167,7 @@ fn finished(out: &Path, result: anyhow::Result<pipeline::Metrics>) -> ExitCode {
 }
 
 fn main() -> ExitCode {
+    gaitd_train::mlp::retain_freed_memory();
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Preset { name } => match Preset::by_name(&name).map(|p| toml::to_string(&p)) {

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Shape, Tensor, Var};
 use candle_nn::{Linear, Module, Optimizer, VarBuilder, VarMap};
 use gaitd_weights::{Activation, Layer, Network};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -36,7 +36,11 @@ impl Mlp {
         let mut h = x.clone();
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
-            h = l.forward(&h)?;
+            h = if i == 0 && !x.track_op() && x.rank() == 2 {
+                first_layer_of_data(l, x)?
+            } else {
+                l.forward(&h)?
+            };
             if i < last {
                 h = h.elu(1.0)?;
             }
@@ -262,6 +266,58 @@ pub fn fit(
     Ok(curve)
 }
 
+/// `x · Wᵀ + b` for an input that takes no gradient (a batch of data). candle's matmul
+/// backward computes the input's gradient too, `grad · W`: for the policy's and the
+/// estimator's 2190-wide first layer a third of the backward pass, thrown away.
+fn first_layer_of_data(l: &Linear, x: &Tensor) -> candle_core::Result<Tensor> {
+    let y = l.weight().apply_op1(DataTimesWeightT { x: x.clone() })?;
+    match l.bias() {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
+}
+
+/// The op on `W` (out × in): forward `x · Wᵀ`, backward `gradᵀ · x` only.
+struct DataTimesWeightT {
+    x: Tensor,
+}
+
+impl CustomOp1 for DataTimesWeightT {
+    fn name(&self) -> &'static str {
+        "data-times-weight-t"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(w) = s else {
+            candle_core::bail!("data-times-weight-t: f32 weights only")
+        };
+        let Some((a, b)) = l.contiguous_offsets() else {
+            candle_core::bail!("data-times-weight-t: contiguous weights only")
+        };
+        let w = Tensor::from_slice(&w[a..b], l.shape(), &Device::Cpu)?;
+        let y = self.x.matmul(&w.t()?)?;
+        let shape = y.shape().clone();
+        Ok((CpuStorage::F32(y.flatten_all()?.to_vec1()?), shape))
+    }
+
+    fn bwd(&self, _w: &Tensor, _y: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.t()?.matmul(&self.x)?))
+    }
+}
+
+/// Keeps freed memory in the process instead of handing it back to the kernel. Every candle
+/// op allocates its output, and glibc maps each large one afresh (and trims the heap after
+/// it), so the same pages fault in again on every batch: measured (`examples/fit_speed.rs`),
+/// about 12 000 page faults and a quarter of a policy batch's time. Call it once at start-up.
+pub fn retain_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called before any worker thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 64 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+    }
+}
+
 /// A fresh network with its variables.
 pub fn new_net(sizes: &[usize]) -> Result<(VarMap, Mlp)> {
     let vars = VarMap::new();
@@ -303,6 +359,50 @@ mod tests {
             assert!((r[i] - want).abs() < 1e-5, "{i}: {} vs {want}", r[i]);
         }
         assert_eq!(n.spec().sizes, vec![5, 8, 3]);
+    }
+
+    #[test]
+    fn the_first_layer_of_data_has_the_plain_layers_gradients() {
+        let (vars, net) = new_net(&[7, 5, 3]).unwrap();
+        let x: Vec<f32> = (0..4 * 7).map(|i| ((i * 37) % 11) as f32 / 5.0 - 1.0).collect();
+        let x = tensor(x, 4, 7).unwrap();
+        let loss = |h: Tensor| {
+            net.layers[1]
+                .forward(&h.elu(1.0).unwrap())
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        };
+        let fast = loss(first_layer_of_data(&net.layers[0], &x).unwrap());
+        let plain = loss(net.layers[0].forward(&x).unwrap());
+        assert!((fast.to_scalar::<f32>().unwrap() - plain.to_scalar::<f32>().unwrap()).abs() < 1e-5);
+        let (gf, gp) = (fast.backward().unwrap(), plain.backward().unwrap());
+        let vars = vars.all_vars();
+        assert_eq!(vars.len(), 4);
+        for v in &vars {
+            let (a, b) = (gf.get(v).unwrap(), gp.get(v).unwrap());
+            let d = (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-5, "{:?}: {d}", v.shape());
+        }
+        // An input that carries a gradient (a rolled-out prediction) still gets it.
+        let xv = Var::from_tensor(&x).unwrap();
+        let g = net
+            .forward(xv.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(g.get(xv.as_tensor()).is_some());
     }
 
     #[test]
