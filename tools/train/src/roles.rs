@@ -11,7 +11,7 @@
 use std::ops::Range;
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::Tensor;
 use gaitd_weights::obs::{slot, ACTION_DIM, HISTORY, OBS_DIM};
 use gaitd_weights::Network;
@@ -588,6 +588,47 @@ impl EstimatorNet {
         })
     }
 
+    /// An exported estimator (a weights directory's) to train on, with target statistics
+    /// `stats`: the output layer's folded `y·std + mean` is taken out again for them, so the
+    /// net computes the same function and trains in standardised units.
+    pub fn from_exported(net: &Network, stats: ([f32; 3], [f32; 3])) -> Result<EstimatorNet> {
+        let hidden: Vec<usize> = net.layers[..net.layers.len() - 1]
+            .iter()
+            .map(|l| l.outputs)
+            .collect();
+        let est = EstimatorNet::new(&hidden)?;
+        let data = est
+            .net
+            .0
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+        let last = net.layers.len() - 1;
+        for (i, l) in net.layers.iter().enumerate() {
+            let (mut w, mut b) = (l.weight.clone(), l.bias.clone());
+            if i == last {
+                let (mean, std) = stats;
+                for k in 0..l.outputs {
+                    w[k * l.inputs..(k + 1) * l.inputs]
+                        .iter_mut()
+                        .for_each(|v| *v /= std[k]);
+                    b[k] = (b[k] - mean[k]) / std[k];
+                }
+            }
+            let var = |n: &str| {
+                data.get(&format!("{i}.{n}"))
+                    .with_context(|| format!("estimator layer {i} {n}"))
+            };
+            var("weight")?.set(&tensor(w, l.outputs, l.inputs)?)?;
+            var("bias")?.set(&Tensor::from_vec(b, l.outputs, &candle_core::Device::Cpu)?)?;
+        }
+        drop(data);
+        Ok(EstimatorNet {
+            stats: Some(stats),
+            ..est
+        })
+    }
+
     /// A finished run's estimator to train on: its checkpoint, and the velocity statistics
     /// its first fit took (the expert's training episodes, source 0, of `c`).
     pub fn resume(hidden: &[usize], checkpoint: &Path, c: &Corpus) -> Result<EstimatorNet> {
@@ -715,5 +756,20 @@ mod tests {
         }
         assert_eq!(physical_mask(), planner);
         assert_eq!(physical_mask().iter().sum::<f32>() as usize, slot::PREDICTED_LEN);
+    }
+
+    #[test]
+    fn an_exported_estimator_trains_on_as_the_same_function() {
+        let d = gaitd_weights::random(3, &[16, 8]).unwrap();
+        let stats = ([0.5, 0.1, -0.2], [2.0, 0.5, 0.25]);
+        let est = EstimatorNet::from_exported(&d.estimator, stats).unwrap();
+        let back = est.net.1.export("estimator", &stats.1, &stats.0).unwrap();
+        assert_eq!(back.layers.len(), d.estimator.layers.len());
+        for (a, b) in back.layers.iter().zip(&d.estimator.layers) {
+            let worst = a.weight.iter().chain(&a.bias).zip(b.weight.iter().chain(&b.bias));
+            let worst = worst.map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-5, "{worst}");
+        }
+        assert_eq!(est.stats, Some(stats));
     }
 }
