@@ -19,7 +19,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
-use gaitd_expert::collect::{CollectOptions, CollectSize};
+use gaitd_expert::collect::CollectSize;
 use gaitd_expert::ExpertConfig;
 use gaitd_planner::Estimator;
 use gaitd_train::dagger;
@@ -312,36 +312,6 @@ fn table(name: &str, s: &Sums, n: usize) -> String {
     out + &format!(" {worst:.2} | {n} |")
 }
 
-/// `episodes` of 10 s that the clone of `d` drives alone while the expert labels, half of them
-/// steady, with `noise` (action units) on what is executed.
-fn collect_clone(
-    dir: &Path,
-    d: &gaitd_weights::Dreamer,
-    episodes: usize,
-    noise: f64,
-    seed: u64,
-) -> Result<()> {
-    let model = dagger::model(d)?;
-    let make = |_: usize| -> Option<Box<dyn gaitd_expert::episode::Learner>> {
-        Some(Box::new(dagger::Clone::new(model.clone(), d)))
-    };
-    let size = CollectSize {
-        episodes,
-        episode_s: 10.0,
-        episodes_per_shard: 8,
-        segment_s: 4.0,
-    };
-    let opts = CollectOptions {
-        make_learner: Some(&make),
-        steady: episodes / 2,
-        action_noise_std: noise,
-        ..Default::default()
-    };
-    gaitd_expert::collect::collect_opts(dir, &size, seed, &ExpertConfig::default(), &opts)
-        .map_err(anyhow::Error::msg)?;
-    Ok(())
-}
-
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 3 {
@@ -363,7 +333,7 @@ fn main() -> Result<()> {
             .map_err(anyhow::Error::msg)?;
     }
     if !data.join("clone").exists() {
-        collect_clone(&data.join("clone"), &d, 24, 0.0, seed + 1)?;
+        dagger::collect_clone(&data.join("clone"), &d, 24, 0.0, seed + 1)?;
     }
     // EXTRA=N: N more clone-driven episodes (half steady) with MPPI's action noise (σ 0.2)
     // on what is executed, for training only: more data where the planner goes.
@@ -373,7 +343,7 @@ fn main() -> Result<()> {
         .unwrap_or(0);
     let extra_dir = data.join(format!("clone-noise-{extra}"));
     if extra > 0 && !extra_dir.exists() {
-        collect_clone(&extra_dir, &d, extra, 0.2, seed + 2)?;
+        dagger::collect_clone(&extra_dir, &d, extra, 0.2, seed + 2)?;
     }
     let est = Estimator::new(&d.estimator, &d.manifest.normalisation, gaitd_mlp::Kernel::best())?;
     let mut eps = Vec::new();

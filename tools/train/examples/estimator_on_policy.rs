@@ -14,8 +14,6 @@
 use std::path::Path;
 
 use anyhow::Context;
-use gaitd_expert::collect::{collect_opts, CollectOptions, CollectSize};
-use gaitd_expert::ExpertConfig;
 use gaitd_mlp::Kernel;
 use gaitd_planner::Estimator;
 use gaitd_train::dagger;
@@ -38,25 +36,10 @@ fn main() -> anyhow::Result<()> {
         .context("LR")?
         .unwrap_or(2e-4);
     let d = gaitd_weights::load(weights).map_err(|e| anyhow::anyhow!("{}: {e}", weights.display()))?;
-    let model = dagger::model(&d)?;
     let data = out.join("data");
     if !data.exists() {
-        let make = |_: usize| -> Option<Box<dyn gaitd_expert::episode::Learner>> {
-            Some(Box::new(dagger::Clone::new(model.clone(), &d)))
-        };
-        let size = CollectSize {
-            episodes,
-            episode_s: 10.0,
-            episodes_per_shard: 8,
-            segment_s: 4.0,
-        };
-        let opts = CollectOptions {
-            make_learner: Some(&make),
-            steady: episodes / 2,
-            ..Default::default()
-        };
         let t = std::time::Instant::now();
-        collect_opts(&data, &size, 4242, &ExpertConfig::default(), &opts).map_err(anyhow::Error::msg)?;
+        dagger::collect_clone(&data, &d, episodes, 0.0, 4242)?;
         eprintln!("collected in {:.1} s", t.elapsed().as_secs_f64());
     }
     let eps = gaitd_train::dataset::load(&data, 1)?;

@@ -112,6 +112,37 @@ pub fn model(dreamer: &Dreamer) -> anyhow::Result<std::sync::Arc<Model>> {
     )?))
 }
 
+/// `episodes` of 10 s that the clone of `d` drives alone while the expert labels, half of them
+/// steady (nominal robot, one gait and speed), with `noise` (action units) on what is
+/// executed, into the dataset `dir` (the experiments' clone-driven data).
+pub fn collect_clone(
+    dir: &std::path::Path,
+    d: &Dreamer,
+    episodes: usize,
+    noise: f64,
+    seed: u64,
+) -> anyhow::Result<()> {
+    let model = model(d)?;
+    let make = |_: usize| -> Option<Box<dyn gaitd_expert::episode::Learner>> {
+        Some(Box::new(Clone::new(model.clone(), d)))
+    };
+    let size = gaitd_expert::collect::CollectSize {
+        episodes,
+        episode_s: 10.0,
+        episodes_per_shard: 8,
+        segment_s: 4.0,
+    };
+    let opts = gaitd_expert::collect::CollectOptions {
+        make_learner: Some(&make),
+        steady: episodes / 2,
+        action_noise_std: noise,
+        ..Default::default()
+    };
+    gaitd_expert::collect::collect_opts(dir, &size, seed, &gaitd_expert::ExpertConfig::default(), &opts)
+        .map_err(anyhow::Error::msg)?;
+    Ok(())
+}
+
 /// One closed-loop cell: who drove, what gait and speed, what happened.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Cell {
