@@ -308,7 +308,8 @@ impl CustomOp1 for DataTimesWeightT {
 /// Keeps freed memory in the process instead of handing it back to the kernel. Every candle
 /// op allocates its output, and glibc maps each large one afresh (and trims the heap after
 /// it), so the same pages fault in again on every batch: measured (`examples/fit_speed.rs`),
-/// about 12 000 page faults and a quarter of a policy batch's time. Call it once at start-up.
+/// about 12 000 page faults a policy batch and nearly a third of its time. Call it once at
+/// start-up.
 pub fn retain_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets allocator parameters; called before any worker thread starts.

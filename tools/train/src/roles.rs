@@ -592,6 +592,13 @@ impl EstimatorNet {
     /// `stats`: the output layer's folded `y·std + mean` is taken out again for them, so the
     /// net computes the same function and trains in standardised units.
     pub fn from_exported(net: &Network, stats: ([f32; 3], [f32; 3])) -> Result<EstimatorNet> {
+        anyhow::ensure!(
+            net.layers.len() >= 2 && net.outputs() == 3,
+            "the estimator {} has {} layers and {} outputs (expected hidden layers and 3)",
+            net.name,
+            net.layers.len(),
+            net.outputs()
+        );
         let hidden: Vec<usize> = net.layers[..net.layers.len() - 1]
             .iter()
             .map(|l| l.outputs)
