@@ -365,9 +365,7 @@ fn main() -> Result<()> {
                 .all(|ep| ep.contact.len() == ep.len() && ep.height.len() == ep.len()),
             "{name}: the dataset does not record the feet's contacts and the trunk's position"
         );
-        for ep in e.iter_mut() {
-            gaitd_train::frames::fill_estimates(&est, &mut ep.frames);
-        }
+        gaitd_train::frames::fill_episode_estimates(&est, &mut e);
         // A quarter of the clone's episodes, so that a few steady ones are held out.
         let share = [0.1, 0.25, 0.0][source];
         let (tr, va) = if source < 2 {

@@ -56,9 +56,7 @@ fn main() -> anyhow::Result<()> {
     );
     let fill = |net: &gaitd_weights::Network, c: &mut Corpus| -> anyhow::Result<()> {
         let est = Estimator::new(net, norm, Kernel::best())?;
-        for e in c.episodes.iter_mut() {
-            gaitd_train::frames::fill_estimates(&est, &mut e.frames);
-        }
+        gaitd_train::frames::fill_episode_estimates(&est, &mut c.episodes);
         c.renormalise();
         Ok(())
     };

@@ -55,6 +55,14 @@ pub fn fill_estimates(est: &gaitd_planner::Estimator, frames: &mut [[f32; OBS_DI
     }
 }
 
+/// [`fill_estimates`] for every episode, the episodes on every core.
+pub fn fill_episode_estimates(est: &gaitd_planner::Estimator, episodes: &mut [crate::dataset::Episode]) {
+    use rayon::prelude::*;
+    episodes
+        .par_iter_mut()
+        .for_each(|e| fill_estimates(est, &mut e.frames));
+}
+
 /// The policy's input for tick `t` of an episode: frames `t − 29 ..= t`, oldest first, the
 /// first frame repeated before the episode's start (as the planner fills a fresh history).
 /// `frames` are already normalised; `out` is `HISTORY · OBS_DIM` long.

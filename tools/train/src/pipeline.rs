@@ -11,7 +11,6 @@ use gaitd_mlp::Kernel;
 use gaitd_planner::Estimator;
 use gaitd_weights::obs::{slot, OBS_DIM};
 use gaitd_weights::{Dreamer, Network, Normalisation};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::dagger::{self, Success};
@@ -382,12 +381,6 @@ fn normalisation(c: &Corpus) -> Normalisation {
     }
 }
 
-fn fill_estimates(est: &Estimator, episodes: &mut [Episode]) {
-    episodes
-        .par_iter_mut()
-        .for_each(|e| crate::frames::fill_estimates(est, &mut e.frames));
-}
-
 impl Clock {
     /// The clock of a run or refit into `out`, which must not exist yet (nothing is ever
     /// overwritten).
@@ -446,7 +439,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig, deadline: Option<Syste
         val,
         ..
     } = corpus;
-    fill_estimates(&estimator, &mut episodes);
+    crate::frames::fill_episode_estimates(&estimator, &mut episodes);
     let corpus = Corpus::new(episodes, train, val);
     // Only the estimate's own statistics may change: the estimator read the others.
     let others_same = (0..OBS_DIM)
@@ -595,7 +588,7 @@ fn dagger_round(
     )?;
     l.estimator_net = net;
     let estimator = Estimator::new(&l.estimator_net, &normalisation(&l.corpus), Kernel::best())?;
-    fill_estimates(&estimator, &mut l.corpus.episodes);
+    crate::frames::fill_episode_estimates(&estimator, &mut l.corpus.episodes);
     l.corpus.renormalise();
     clock.lap(&format!("dagger {r} estimator"));
     let opts = policy_opts(p, p.dagger_epochs, 5e-4, p.seed + r as u64);
@@ -848,7 +841,7 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
                 d.episodes
             );
         }
-        fill_estimates(&estimator, &mut eps);
+        crate::frames::fill_episode_estimates(&estimator, &mut eps);
         let (tr, va) = targets::split(eps.len(), p.holdout, targets::split_seed(p.seed, r));
         train.extend(tr.into_iter().map(|i| episodes.len() + i));
         val.extend(va.into_iter().map(|i| episodes.len() + i));
