@@ -303,6 +303,27 @@ impl Csv {
             .unwrap_or_else(|| panic!("no column {name} in {:?}", self.header));
         self.rows.iter().map(|r| r[i]).collect()
     }
+
+    /// Asserts the trunk within `tol` of the daemon's stand height (0.28 m) over the last
+    /// `last_s` s of the log; `context` (the processes' summaries) goes into the failure.
+    pub fn assert_stands(&self, last_s: f64, tol: f64, context: &str) {
+        const STAND_HEIGHT: f64 = 0.28;
+        let (z, t) = (self.column("truth_base_pos_z"), self.column("sim_time_s"));
+        let end = *t.last().expect("an empty episode log");
+        let window: Vec<f64> = z
+            .iter()
+            .zip(&t)
+            .filter(|(_, t)| **t >= end - last_s)
+            .map(|(z, _)| *z)
+            .collect();
+        assert!(window.len() > 100, "too few rows in the window: {}", window.len());
+        for z in &window {
+            assert!(
+                (z - STAND_HEIGHT).abs() <= tol,
+                "trunk height {z} outside {STAND_HEIGHT} ± {tol}\n{context}"
+            );
+        }
+    }
 }
 
 /// A minimal MJCF with the standard Go1 names (and an actuator the simulator must ignore),

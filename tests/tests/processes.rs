@@ -7,8 +7,6 @@ use gaitd_e2e::{minimal_go1_mjcf, scenario, stand_sim, unique_prefix, Csv, Outpu
 
 /// Episode-log column of the trunk height (see sim/README.md).
 const TRUNK_Z: &str = "truth_base_pos_z";
-/// The daemon's default stand height, m.
-const STAND_HEIGHT: f64 = 0.28;
 
 /// Runs the simulator and the daemon in lockstep for `duration` s and returns the log.
 fn lockstep_run(test: &str, duration: &str, log: &Path) -> String {
@@ -37,25 +35,6 @@ fn lockstep_run(test: &str, duration: &str, log: &Path) -> String {
     out.stdout
 }
 
-fn assert_stands(csv: &Csv, last_s: f64, tol: f64) {
-    let z = csv.column(TRUNK_Z);
-    let t = csv.column("sim_time_s");
-    let end = *t.last().unwrap();
-    let window: Vec<f64> = z
-        .iter()
-        .zip(&t)
-        .filter(|(_, t)| **t >= end - last_s)
-        .map(|(z, _)| *z)
-        .collect();
-    assert!(window.len() > 100, "too few rows in the window: {}", window.len());
-    for z in &window {
-        assert!(
-            (z - STAND_HEIGHT).abs() <= tol,
-            "trunk height {z} outside {STAND_HEIGHT} ± {tol}"
-        );
-    }
-}
-
 #[test]
 fn the_daemon_stands_the_robot_up_in_lockstep() {
     let _serial = gaitd_e2e::exclusive();
@@ -70,7 +49,7 @@ fn the_daemon_stands_the_robot_up_in_lockstep() {
         "the episode should start lying down"
     );
     // …and stands within ±1 cm of the target for the last 2 s.
-    assert_stands(&csv, 2.0, 0.01);
+    csv.assert_stands(2.0, 0.01, &summary);
 }
 
 #[test]
@@ -94,8 +73,51 @@ fn the_daemon_stands_the_robot_up_in_real_time() {
     daemon.assert_success();
     assert!(daemon.stdout.contains("gaitd loop summary"), "{}", daemon.stdout);
     assert!(sim.stdout.contains("fallen no"), "{}", sim.stdout);
+    // The simulator steps as the robot's own computer would, not behind the host's other work:
+    // where the daemon got SCHED_FIFO, so did the simulator, one level below it.
+    assert!(sim.stdout.contains("real-time set-up:"), "{}", sim.stdout);
+    if daemon.stderr.contains("SCHED_FIFO priority 80") {
+        assert!(sim.stderr.contains("SCHED_FIFO priority 70"), "{}", sim.stderr);
+    }
     // Real time on a shared machine: a looser band than lockstep, still a standing robot.
-    assert_stands(&csv, 2.0, 0.02);
+    let context = format!("{}\n{}", sim.stdout, daemon.stdout);
+    csv.assert_stands(2.0, 0.02, &context);
+}
+
+/// Work at normal priority on every core (a build, another test binary) must not stop the
+/// robot's states: with the simulator at the normal priority it did, the daemon damped on the
+/// stale states and the robot sagged (5 of 5 runs under three busy loops, `--rt-priority 0`).
+#[test]
+fn the_robot_stands_in_real_time_beside_busy_work_on_every_core() {
+    let _serial = gaitd_e2e::exclusive();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let hogs: Vec<_> = (0..cores + 1)
+        .map(|_| {
+            let stop = std::sync::Arc::clone(&stop);
+            std::thread::spawn(move || {
+                let mut x = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            })
+        })
+        .collect();
+    let (sim, daemon, csv) = realtime_run("stand-busy", 5.0, None);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    hogs.into_iter().for_each(|h| h.join().unwrap());
+    sim.assert_success();
+    daemon.assert_success();
+    if !(daemon.stderr.contains("SCHED_FIFO priority 80") && sim.stderr.contains("SCHED_FIFO priority 70")) {
+        // Without real-time scheduling nothing orders the robot before the busy work.
+        eprintln!(
+            "not judged: this system grants no SCHED_FIFO\n{}\n{}",
+            sim.stderr, daemon.stderr
+        );
+        return;
+    }
+    let context = format!("{}\n{}", sim.stdout, daemon.stdout);
+    csv.assert_stands(2.0, 0.02, &context);
 }
 
 #[test]
@@ -375,10 +397,12 @@ fn the_daemon_survives_a_simulator_restart_and_stands_the_new_robot() {
     run("2", None).assert_success();
     std::thread::sleep(Duration::from_millis(300));
     let log_s = log.display().to_string();
-    run("4", Some(&log_s)).assert_success();
+    let second = run("4", Some(&log_s));
+    second.assert_success();
     daemon.signal(libc::SIGTERM);
     let d = daemon.wait(Duration::from_secs(10));
     d.assert_success();
     assert!(d.stdout.contains("peer restarts 1"), "{}", d.stdout);
-    assert_stands(&Csv::read(&log), 1.5, 0.02);
+    let context = format!("{}\n{}", second.stdout, d.stdout);
+    Csv::read(&log).assert_stands(1.5, 0.02, &context);
 }

@@ -70,15 +70,6 @@ fn a_hijacking_publisher_is_rejected_and_counted_while_the_simulator_is_live() {
     assert!(d.stdout.contains("peer restarts 0"), "{}", d.stdout);
     assert!(d.stdout.contains("foreign_session"), "{}", d.stdout);
     // The real robot stood through it: the trunk at the stand height for the last 1.5 s.
-    let csv = Csv::read(&log);
-    let (z, time) = (csv.column("truth_base_pos_z"), csv.column("sim_time_s"));
-    let end = *time.last().unwrap();
-    let window: Vec<f64> = z
-        .iter()
-        .zip(&time)
-        .filter(|(_, t)| **t >= end - 1.5)
-        .map(|(z, _)| *z)
-        .collect();
-    assert!(window.len() > 100);
-    assert!(window.iter().all(|z| (z - 0.28).abs() <= 0.02), "{window:?}");
+    let context = format!("{}\n{}", sim.stdout, d.stdout);
+    Csv::read(&log).assert_stands(1.5, 0.02, &context);
 }

@@ -157,8 +157,9 @@ pub struct Cli {
     #[arg(long, value_name = "CPUS")]
     pub sim_cpu: Option<String>,
     /// Start each gaitd under SCHED_FIFO at this priority (3..=98), each gaitd-sim one below
-    /// it and the suite's observer thread two below (like `chrt -f`). A daemon with its own
-    /// real-time set-up overrides it for its control thread.
+    /// it and the suite's observer thread two below (like `chrt -f`). The daemon's and the
+    /// simulator's own real-time set-up (config `realtime`, `--rt-priority`) override it for
+    /// the control and the stepping thread.
     #[arg(long, value_name = "PRIO")]
     pub rt_priority: Option<i32>,
     /// Report directory (readiness.md, readiness.json, logs/ of every process started).

@@ -34,6 +34,7 @@ use gaitd_sim::scenario::Scenario;
 
 use crate::summary::Summary;
 use crate::{fail, Cli, Failure};
+use gaitd_service::RealtimeConfig;
 
 /// How many published states are remembered to judge command lateness.
 const STATE_TIMES: usize = 64;
@@ -251,7 +252,12 @@ impl Bridge {
         Ok(())
     }
 
-    pub fn run_realtime(&mut self, shutdown: &AtomicBool) -> Result<(), Failure> {
+    /// Steps in real time on this thread after giving it `rt` (lockstep never gets a real-time
+    /// policy: it runs flat out and would starve the machine).
+    pub fn run_realtime(&mut self, shutdown: &AtomicBool, rt: &RealtimeConfig) -> Result<(), Failure> {
+        let report = gaitd_service::realtime::apply(rt);
+        report.log();
+        self.summary.realtime = report.summary();
         gaitd_rt::tighten_timer_slack();
         let dt = self.env.physics_dt();
         let dt_ns = (dt * 1e9) as u64;

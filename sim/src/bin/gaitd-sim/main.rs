@@ -50,6 +50,13 @@ pub struct Cli {
     /// Real time only: a command answering a state older than this is counted late, ms.
     #[arg(long, default_value_t = 10.0)]
     late_ms: f64,
+    /// Real time only: SCHED_FIFO priority of the stepping thread, with its memory locked, as
+    /// `tools/systemd/gaitd-sim.service` runs it (below the daemon's 80: on a shared core the
+    /// controller comes first). A robot's own computer is not descheduled by the host's other
+    /// work; a simulator at normal priority is, and the daemon rightly damps when its states
+    /// stop. 0: the normal scheduler. Not permitted by the system: a warning, and it runs on.
+    #[arg(long, default_value_t = 70, value_parser = clap::value_parser!(i32).range(0..=99))]
+    rt_priority: i32,
     /// Lockstep only: give up when no command arrives for this long, s.
     #[arg(long, default_value_t = 30.0)]
     lockstep_timeout_s: f64,
@@ -85,6 +92,17 @@ fn main() -> ExitCode {
             tracing::error!("{:#}", e.error);
             ExitCode::from(e.code)
         }
+    }
+}
+
+/// The stepping thread's set-up for `--rt-priority` (0: none).
+fn realtime_config(priority: i32) -> gaitd_service::RealtimeConfig {
+    if priority == 0 {
+        return gaitd_service::RealtimeConfig::off();
+    }
+    gaitd_service::RealtimeConfig {
+        priority,
+        ..Default::default()
     }
 }
 
@@ -195,7 +213,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
     let result = if cli.lockstep {
         bridge.run_lockstep(&shutdown, cli.lockstep_timeout_s)
     } else {
-        bridge.run_realtime(&shutdown)
+        bridge.run_realtime(&shutdown, &realtime_config(cli.rt_priority))
     };
     supervisor.stop();
     let finished = bridge.finish();

@@ -19,6 +19,8 @@ pub struct Summary {
     pub missing_command_ticks: u64,
     pub damping_timeouts: u64,
     pub overruns: u64,
+    /// What the stepping thread's real-time set-up got (real time only).
+    pub realtime: String,
     fallen: bool,
     /// Ring of the last HEIGHT_WINDOW_S of trunk heights, preallocated.
     heights: Vec<f64>,
@@ -42,6 +44,7 @@ impl Summary {
             missing_command_ticks: 0,
             damping_timeouts: 0,
             overruns: 0,
+            realtime: String::new(),
             fallen: false,
             heights: vec![0.0; n],
             next: 0,
@@ -83,6 +86,7 @@ impl Summary {
                 "  late commands {}  ticks without a command {}  damping timeouts {}  physics overruns {}",
                 self.late_commands, self.missing_command_ticks, self.damping_timeouts, self.overruns
             );
+            let _ = writeln!(s, "  real-time set-up: {}", self.realtime);
         }
         if self.filled > 0 {
             let w = &self.heights[..self.filled];
