@@ -20,12 +20,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::action_space::ActionSpace;
 use crate::episode::{
-    run_episode_driven, Drive, EpisodeResult, EpisodeSpec, Learner, ModelParams, Push, PushClock, Segment,
+    run_episode_labelled, Drive, EpisodeResult, EpisodeSpec, Learner, ModelParams, Push, PushClock, Segment,
     Tick, DOMAIN_FIELDS,
 };
 use crate::expert::ExpertConfig;
 use crate::gait::Gait;
 use crate::{uniform, write_atomic};
+use gaitd_schema::NUM_JOINTS;
 
 pub const FORMAT: &str = "gaitd-expert-dataset/2";
 
@@ -262,6 +263,15 @@ pub struct Manifest {
     /// The first this many episodes are steady (`collect::steady`).
     #[serde(default)]
     pub steady_episodes: usize,
+    /// Whether the expert labelled every tick (`action`, `tau`). A dataset without labels
+    /// (NaN there; learners drove every episode) is data for the planner's models, never for
+    /// cloning.
+    #[serde(default = "labelled_default")]
+    pub labelled: bool,
+}
+
+fn labelled_default() -> bool {
+    true
 }
 
 impl Manifest {
@@ -400,7 +410,7 @@ impl Columns {
         self.u8s.entry(name).or_default().extend(v);
     }
 
-    fn push(&mut self, episode: i32, domain: &[f64; DOMAIN_WIDTH], k: &Tick) {
+    fn push(&mut self, episode: i32, domain: &[f64; DOMAIN_WIDTH], k: &Tick, labelled: bool) {
         let (o, out, c) = (k.obs, k.out, k.command);
         self.i32s.push(episode);
         self.f("time_s", [k.t]);
@@ -420,8 +430,10 @@ impl Columns {
         self.f("foot_phase", out.foot_phase);
         self.u("stance", out.stance.map(u8::from));
         self.u("contact", k.truth.contact);
-        self.f("tau", out.tau);
-        self.f("action", *k.action);
+        // Without labels the MPC did not run: NaN, never a plausible zero torque.
+        let label = |v: [f64; NUM_JOINTS]| if labelled { v } else { [f64::NAN; NUM_JOINTS] };
+        self.f("tau", label(out.tau));
+        self.f("action", label(*k.action));
         self.f("executed", *k.executed);
         self.f("power_w", [k.truth.power_w]);
         self.f("push", k.push);
@@ -500,6 +512,10 @@ pub struct CollectOptions<'a> {
     pub make_learner: Option<MakeLearner<'a>>,
     /// The first `steady` episodes are steady (see [`steady`]); the rest as `domain` says.
     pub steady: usize,
+    /// Whether the expert labels every tick. Without (a learner that reads no labels must
+    /// drive every episode) its MPC does not run: about four times the ticks per second, and
+    /// the dataset's `action` and `tau` are NaN.
+    pub labels: bool,
 }
 
 impl Default for CollectOptions<'_> {
@@ -510,6 +526,7 @@ impl Default for CollectOptions<'_> {
             action_noise_std: 0.0,
             make_learner: None,
             steady: 0,
+            labels: true,
         }
     }
 }
@@ -560,14 +577,16 @@ fn record(
     episode: usize,
     spec: &EpisodeSpec,
     make_learner: Option<MakeLearner<'_>>,
+    labels: bool,
 ) -> Result<Recorded, String> {
     let mut cols = Columns::default();
     let domain = spec.domain();
     let mut learner = make_learner.and_then(|f| f(episode));
     let r = {
-        let mut hook = |k: &Tick| cols.push(episode as i32, &domain, k);
+        let mut hook = |k: &Tick| cols.push(episode as i32, &domain, k, labels);
         let l = learner.as_mut().map(|b| &mut **b as &mut dyn Learner);
-        run_episode_driven(spec, Some(&mut hook), l).map_err(|e| format!("episode {episode}: {e}"))?
+        run_episode_labelled(spec, Some(&mut hook), l, labels)
+            .map_err(|e| format!("episode {episode}: {e}"))?
     };
     cols.end_episode(r.fell);
     Ok((cols, r, learner.is_some()))
@@ -598,6 +617,9 @@ pub fn collect_opts(
             "action noise {} must be finite and >= 0",
             opts.action_noise_std
         ));
+    }
+    if !opts.labels && opts.make_learner.is_none() {
+        return Err("a dataset without labels needs a learner to drive its episodes".into());
     }
     expert.validate()?;
     opts.domain.validate()?;
@@ -630,7 +652,7 @@ pub fn collect_opts(
             let runs: Vec<Recorded> = chunk
                 .par_iter()
                 .enumerate()
-                .map(|(i, spec)| record(first + i, spec, opts.make_learner))
+                .map(|(i, spec)| record(first + i, spec, opts.make_learner, opts.labels))
                 .collect::<Result<_, String>>()?;
             let file = format!("shard-{shard:04}.safetensors");
             let mut cols = Columns::default();
@@ -695,6 +717,7 @@ pub fn collect_opts(
         domain_fields: DOMAIN_FIELDS.iter().map(|s| s.to_string()).collect(),
         episode_info: episode_info.into_iter().flatten().collect(),
         steady_episodes: opts.steady.min(size.episodes),
+        labelled: opts.labels,
     };
     let text = toml::to_string(&manifest).map_err(|e| e.to_string())?;
     write_atomic(&manifest_path, text.as_bytes())?;

@@ -360,10 +360,26 @@ fn validate(spec: &EpisodeSpec, learner: bool) -> Result<(), String> {
 /// is clipped to the action space before it is sent. A fall ends the episode.
 pub fn run_episode_driven(
     spec: &EpisodeSpec,
+    hook: Option<TickHook>,
+    learner: Option<&mut dyn Learner>,
+) -> Result<EpisodeResult, String> {
+    run_episode_labelled(spec, hook, learner, true)
+}
+
+/// As [`run_episode_driven`]; with `hook_labels` false the hook records no labels, so with a
+/// learner that reads none the expert's MPC does not run (its clock only): the same episode
+/// at about a quarter of the cost, and the hook's `Tick::action` and `Tick::out` torques are
+/// zeros. Without labels a learner must drive.
+pub fn run_episode_labelled(
+    spec: &EpisodeSpec,
     mut hook: Option<TickHook>,
     mut learner: Option<&mut dyn Learner>,
+    hook_labels: bool,
 ) -> Result<EpisodeResult, String> {
     validate(spec, learner.is_some())?;
+    if !hook_labels && learner.is_none() {
+        return Err("an episode without labels needs a learner to drive it".into());
+    }
     let model = Arc::new(Go1Model::builtin(&spec.physics_params()).map_err(|e| e.to_string())?);
     let mass = model.total_mass();
     let mut env = Go1Env::new(
@@ -402,7 +418,7 @@ pub fn run_episode_driven(
         gait: spec.gait,
     };
     let mut next_segment = 0;
-    let labels = hook.is_some() || learner.as_ref().is_none_or(|l| l.reads_labels());
+    let labels = (hook.is_some() && hook_labels) || learner.as_ref().is_none_or(|l| l.reads_labels());
     for tick in 0..ticks {
         let t = tick as f64 * dt;
         while next_segment < spec.segments.len() && t >= spec.segments[next_segment].at_s {

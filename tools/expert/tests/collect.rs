@@ -233,3 +233,101 @@ fn action_noise_perturbs_what_is_executed_only() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Drives with a fixed sway and never reads the expert's labels.
+struct Sway;
+
+impl Learner for Sway {
+    fn act(&mut self, tick: &Tick) -> [f64; 12] {
+        std::array::from_fn(|j| 0.3 * (7.0 * tick.t + j as f64).sin())
+    }
+    fn reads_labels(&self) -> bool {
+        false
+    }
+}
+
+#[test]
+fn without_labels_the_same_episodes_are_recorded_with_nan_labels_and_no_mpc() {
+    let size = CollectSize {
+        episodes: 2,
+        episode_s: 2.0,
+        episodes_per_shard: 2,
+        segment_s: 0.6,
+    };
+    let make = |_: usize| -> Option<Box<dyn Learner>> { Some(Box::new(Sway)) };
+    let collect_as = |name: &str, labels: bool| {
+        let dir = scratch(name);
+        let opts = CollectOptions {
+            make_learner: Some(&make),
+            action_noise_std: 0.1,
+            labels,
+            ..CollectOptions::default()
+        };
+        let m = collect_opts(&dir, &size, 4, &ExpertConfig::default(), &opts).unwrap();
+        let bytes = std::fs::read(dir.join(&m.shards[0].file)).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        (m, bytes)
+    };
+    let (with, with_bytes) = collect_as("labelled", true);
+    let (without, without_bytes) = collect_as("unlabelled", false);
+    assert!(with.labelled && !without.labelled);
+    assert_eq!(with.ticks, without.ticks);
+    let (a, b) = (
+        SafeTensors::deserialize(&with_bytes).unwrap(),
+        SafeTensors::deserialize(&without_bytes).unwrap(),
+    );
+    // The same episodes, tick for tick: the learner never saw the labels.
+    for name in [
+        "q",
+        "dq",
+        "imu_quat",
+        "executed",
+        "base_lin_vel_body",
+        "power_w",
+        "clock",
+    ] {
+        assert_eq!(f32s(&a, name), f32s(&b, name), "{name}");
+    }
+    for name in ["action", "tau"] {
+        assert!(f32s(&a, name).iter().all(|v| v.is_finite()), "{name}");
+        assert!(f32s(&b, name).iter().all(|v| v.is_nan()), "{name}");
+    }
+    // An old manifest without the field reads as labelled.
+    let text = toml::to_string(&without)
+        .unwrap()
+        .replace("labelled = false\n", "");
+    let old: gaitd_expert::collect::Manifest = toml::from_str(&text).unwrap();
+    assert!(old.labelled);
+
+    // The MPC is what is skipped.
+    let mut spec = gaitd_expert::episode::EpisodeSpec::flat(gaitd_expert::gait::Gait::named()[0].1, 0.5, 1.0);
+    spec.drive = gaitd_expert::episode::Drive::ActionSpace;
+    let solves = |labels: bool| {
+        let mut hook = |_: &Tick| {};
+        let mut l = Sway;
+        gaitd_expert::episode::run_episode_labelled(&spec, Some(&mut hook), Some(&mut l), labels)
+            .unwrap()
+            .mpc_solves
+    };
+    assert!(solves(true) > 100);
+    assert_eq!(solves(false), 0);
+
+    // Nobody to drive without labels: refused before anything is written.
+    let dir = scratch("unlabelled-expert");
+    let opts = CollectOptions {
+        labels: false,
+        ..CollectOptions::default()
+    };
+    let e = collect_opts(&dir, &size, 4, &ExpertConfig::default(), &opts).unwrap_err();
+    assert!(e.contains("learner"), "{e}");
+    assert!(!dir.exists());
+    let none = |_: usize| -> Option<Box<dyn Learner>> { None };
+    let opts = CollectOptions {
+        labels: false,
+        make_learner: Some(&none),
+        ..CollectOptions::default()
+    };
+    let e = collect_opts(&dir, &size, 4, &ExpertConfig::default(), &opts).unwrap_err();
+    assert!(e.contains("learner"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

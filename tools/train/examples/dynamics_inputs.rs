@@ -13,7 +13,8 @@
 //! episodes of 10 s that the clone of WEIGHTS drives alone, 12 of them steady); frames get the
 //! estimate of WEIGHTS' estimator, as the daemon's frames do. `VARIANTS=0,5` runs only those
 //! rows; `TRAIN_SHARE=0.5` trains on that share of the training episodes; `EXTRA=96` adds that
-//! many clone-driven episodes with MPPI's action noise to the training set.
+//! many clone-driven episodes with MPPI's action noise to the training set (collected without
+//! the expert's labels, which the dynamics does not read).
 
 use std::path::Path;
 
@@ -333,7 +334,7 @@ fn main() -> Result<()> {
             .map_err(anyhow::Error::msg)?;
     }
     if !data.join("clone").exists() {
-        dagger::collect_clone(&data.join("clone"), &d, 24, 0.0, seed + 1)?;
+        dagger::collect_clone(&data.join("clone"), &d, 24, 0.0, seed + 1, true)?;
     }
     // EXTRA=N: N more clone-driven episodes (half steady) with MPPI's action noise (σ 0.2)
     // on what is executed, for training only: more data where the planner goes.
@@ -343,7 +344,7 @@ fn main() -> Result<()> {
         .unwrap_or(0);
     let extra_dir = data.join(format!("clone-noise-{extra}"));
     if extra > 0 && !extra_dir.exists() {
-        dagger::collect_clone(&extra_dir, &d, extra, 0.2, seed + 2)?;
+        dagger::collect_clone(&extra_dir, &d, extra, 0.2, seed + 2, false)?;
     }
     let est = Estimator::new(&d.estimator, &d.manifest.normalisation, gaitd_mlp::Kernel::best())?;
     let mut eps = Vec::new();

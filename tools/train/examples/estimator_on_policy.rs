@@ -39,7 +39,7 @@ fn main() -> anyhow::Result<()> {
     let data = out.join("data");
     if !data.exists() {
         let t = std::time::Instant::now();
-        dagger::collect_clone(&data, &d, episodes, 0.0, 4242)?;
+        dagger::collect_clone(&data, &d, episodes, 0.0, 4242, true)?;
         eprintln!("collected in {:.1} s", t.elapsed().as_secs_f64());
     }
     let eps = gaitd_train::dataset::load(&data, 1)?;

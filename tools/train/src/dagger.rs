@@ -112,15 +112,18 @@ pub fn model(dreamer: &Dreamer) -> anyhow::Result<std::sync::Arc<Model>> {
     )?))
 }
 
-/// `episodes` of 10 s that the clone of `d` drives alone while the expert labels, half of them
-/// steady (nominal robot, one gait and speed), with `noise` (action units) on what is
-/// executed, into the dataset `dir` (the experiments' clone-driven data).
+/// `episodes` of 10 s that the clone of `d` drives alone, half of them steady (nominal robot,
+/// one gait and speed), with `noise` (action units) on what is executed, into the dataset
+/// `dir` (the experiments' clone-driven data). With `labels` the expert labels every tick;
+/// without, its MPC does not run (about four times the ticks per second) and the dataset is
+/// for the planner's models only.
 pub fn collect_clone(
     dir: &std::path::Path,
     d: &Dreamer,
     episodes: usize,
     noise: f64,
     seed: u64,
+    labels: bool,
 ) -> anyhow::Result<()> {
     let model = model(d)?;
     let make = |_: usize| -> Option<Box<dyn gaitd_expert::episode::Learner>> {
@@ -136,6 +139,7 @@ pub fn collect_clone(
         make_learner: Some(&make),
         steady: episodes / 2,
         action_noise_std: noise,
+        labels,
         ..Default::default()
     };
     gaitd_expert::collect::collect_opts(dir, &size, seed, &gaitd_expert::ExpertConfig::default(), &opts)

@@ -20,7 +20,11 @@ pub struct Episode {
     pub frames: Vec<[f32; OBS_DIM]>,
     /// What was executed at `t` (clipped) and the expert's label for `t`.
     pub executed: Vec<[f32; ACTION_DIM]>,
+    /// Empty when `unlabelled`.
     pub label: Vec<[f32; ACTION_DIM]>,
+    /// From a dataset without the expert's labels (`Manifest::labelled` false): data for the
+    /// planner's models, never for the policy.
+    pub unlabelled: bool,
     /// Truth: body-frame linear velocity, gyro, requested command.
     pub vel_body: Vec<[f32; 3]>,
     pub gyro: Vec<[f32; 3]>,
@@ -125,8 +129,15 @@ fn load_with(dir: &Path, source: usize, keep_raw: bool) -> Result<Vec<Episode>> 
             st,
             ticks: info.ticks,
         };
+        let first = out.len();
         load_shard(&shard, source, q_nominal, clip, keep_raw, &mut out)
             .with_context(|| format!("{}", path.display()))?;
+        if !manifest.labelled {
+            for e in &mut out[first..] {
+                e.label = Vec::new();
+                e.unlabelled = true;
+            }
+        }
     }
     Ok(out)
 }

@@ -61,7 +61,9 @@ impl Sums {
 fn replay(model: &Model, e: &Episode) -> Sums {
     let mut ws = model.workspace();
     let mut s = Sums::default();
-    let scored = if e.fell {
+    let scored = if e.unlabelled {
+        0
+    } else if e.fell {
         e.len().saturating_sub(PRE_FALL_DROP)
     } else {
         e.len()

@@ -212,7 +212,12 @@ pub fn train_policy(
     noise: f32,
     ckpt: Option<&Path>,
 ) -> Result<(Network, PolicyMetrics)> {
-    let tail = |e: &Episode| if e.fell { PRE_FALL_DROP } else { 0 };
+    // An unlabelled episode (no expert's action to clone) gives no samples.
+    let tail = |e: &Episode| match (e.unlabelled, e.fell) {
+        (true, _) => e.len(),
+        (false, true) => PRE_FALL_DROP,
+        (false, false) => 0,
+    };
     let tr = c.samples(&c.train, tail);
     let va = c.samples(&c.val, tail);
     let (vars, net) = (&p.vars, &p.net);

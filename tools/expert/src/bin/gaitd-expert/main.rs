@@ -239,6 +239,7 @@ fn collect(a: &CollectArgs) -> anyhow::Result<()> {
         action_noise_std: a.action_noise,
         make_learner: None,
         steady: a.steady,
+        labels: true,
     };
     let m = gaitd_expert::collect::collect_opts(out, &size, a.seed, &expert, &opts)
         .map_err(anyhow::Error::msg)?;
