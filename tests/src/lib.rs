@@ -13,6 +13,44 @@ pub fn exclusive() -> std::sync::MutexGuard<'static, ()> {
     LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
+/// A machine stall this long can starve the daemon of 2 states, which it must answer by
+/// damping (the readiness suite's `stale_state`).
+const EXCUSING_STALL_NS: u64 = 5_000_000;
+
+/// Runs a real-time check (`attempt`: the processes, then `Err` with what was wrong) up to 3
+/// times. An attempt that fails while the machine itself stalled (a SCHED_FIFO 99 probe on
+/// every CPU held off 5 ms or more, `gaitd-stallprobe`) runs again; a failure without such a
+/// stall, or without a real-time probe to tell, fails the test at once. Dirty pages are written
+/// back before each attempt: a build's writeback holds this kind of VM off for whole ticks.
+pub fn realtime_attempts(what: &str, mut attempt: impl FnMut() -> Result<(), String>) {
+    let mut failures = Vec::new();
+    for k in 1..=3 {
+        // SAFETY: sync(2) takes no arguments and cannot fail.
+        unsafe { libc::sync() };
+        let mut probe = gaitd_stallprobe::StallProbe::start();
+        let result = attempt();
+        probe.stop();
+        let Err(e) = result else { return };
+        let worst = probe.stalls().iter().map(|s| s.late_ns).max().unwrap_or(0);
+        if !probe.realtime || worst < EXCUSING_STALL_NS {
+            panic!(
+                "{what}: failed with the machine's worst stall {:.1} ms (probe real-time: {}):\n{e}",
+                worst as f64 * 1e-6,
+                probe.realtime
+            );
+        }
+        eprintln!(
+            "{what}: attempt {k} failed while the machine stalled {:.1} ms; running it again",
+            worst as f64 * 1e-6
+        );
+        failures.push(e);
+    }
+    panic!(
+        "{what}: the machine stalled in each of 3 attempts:\n{}",
+        failures.join("\n---\n")
+    );
+}
+
 /// The directory holding the workspace's binaries (next to this test executable's deps/).
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("current exe");
@@ -307,6 +345,13 @@ impl Csv {
     /// Asserts the trunk within `tol` of the daemon's stand height (0.28 m) over the last
     /// `last_s` s of the log; `context` (the processes' summaries) goes into the failure.
     pub fn assert_stands(&self, last_s: f64, tol: f64, context: &str) {
+        if let Err(e) = self.stands(last_s, tol) {
+            panic!("{e}\n{context}");
+        }
+    }
+
+    /// As [`Csv::assert_stands`], the failure as an `Err` (for [`realtime_attempts`]).
+    pub fn stands(&self, last_s: f64, tol: f64) -> Result<(), String> {
         const STAND_HEIGHT: f64 = 0.28;
         let (z, t) = (self.column("truth_base_pos_z"), self.column("sim_time_s"));
         let end = *t.last().expect("an empty episode log");
@@ -316,12 +361,12 @@ impl Csv {
             .filter(|(_, t)| **t >= end - last_s)
             .map(|(z, _)| *z)
             .collect();
-        assert!(window.len() > 100, "too few rows in the window: {}", window.len());
-        for z in &window {
-            assert!(
-                (z - STAND_HEIGHT).abs() <= tol,
-                "trunk height {z} outside {STAND_HEIGHT} ± {tol}\n{context}"
-            );
+        if window.len() <= 100 {
+            return Err(format!("too few rows in the window: {}", window.len()));
+        }
+        match window.iter().find(|z| (*z - STAND_HEIGHT).abs() > tol) {
+            Some(z) => Err(format!("trunk height {z} outside {STAND_HEIGHT} ± {tol}")),
+            None => Ok(()),
         }
     }
 }
