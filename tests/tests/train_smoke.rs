@@ -21,6 +21,8 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
         "report/losses.png",
         "data/expert/dataset.toml",
         "data/dagger-1/dataset.toml",
+        // The model data: the final clone drives without the expert's labels.
+        "data/model-2/dataset.toml",
         "checkpoints/policy-0.safetensors",
         "checkpoints/estimator.safetensors",
     ] {
@@ -28,6 +30,12 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     }
     let report = std::fs::read_to_string(out.join("report/metrics.md")).unwrap();
     assert!(report.contains("| velocity |"), "{report}");
+    assert!(
+        report.contains("| model-2 | 2 |") && report.contains("| model data |"),
+        "{report}"
+    );
+    let model_data = std::fs::read_to_string(out.join("data/model-2/dataset.toml")).unwrap();
+    assert!(model_data.contains("labelled = false"), "{model_data}");
     // The held-out rollouts are scored as the planner rolls out: the velocity slot from the
     // estimator, and the dynamics' own prediction of it beside.
     assert!(report.contains("base_lin_vel_dynamics"), "{report}");
@@ -210,6 +218,13 @@ fn a_run_past_its_deadline_stops_after_the_first_dagger_round() {
     assert_eq!(dagger[1]["round"], 1);
     assert!(out.join("data/dagger-1/dataset.toml").exists());
     assert!(!out.join("data/dagger-2").exists());
+    // Past the deadline the model data gets no time: none is collected.
+    assert!(
+        run.stderr.contains("deadline: 0 of 2 model-data episodes"),
+        "{}",
+        run.stderr
+    );
+    assert!(!out.join("data/model-2").exists());
     let report = std::fs::read_to_string(out.join("report/metrics.md")).unwrap();
     assert!(
         report.contains("1 of the preset's 2 DAgger rounds ran"),

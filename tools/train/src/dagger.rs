@@ -125,25 +125,46 @@ pub fn collect_clone(
     seed: u64,
     labels: bool,
 ) -> anyhow::Result<()> {
-    let model = model(d)?;
-    let make = |_: usize| -> Option<Box<dyn gaitd_expert::episode::Learner>> {
-        Some(Box::new(Clone::new(model.clone(), d)))
-    };
     let size = gaitd_expert::collect::CollectSize {
         episodes,
         episode_s: 10.0,
         episodes_per_shard: 8,
         segment_s: 4.0,
     };
+    collect_clone_sized(
+        dir,
+        d,
+        &size,
+        noise,
+        seed,
+        labels,
+        &gaitd_expert::ExpertConfig::default(),
+    )
+}
+
+/// [`collect_clone`] with the episodes' size and the expert (its clock and gait schedule, and
+/// its labels if any) given.
+pub fn collect_clone_sized(
+    dir: &std::path::Path,
+    d: &Dreamer,
+    size: &gaitd_expert::collect::CollectSize,
+    noise: f64,
+    seed: u64,
+    labels: bool,
+    expert: &gaitd_expert::ExpertConfig,
+) -> anyhow::Result<()> {
+    let model = model(d)?;
+    let make = |_: usize| -> Option<Box<dyn gaitd_expert::episode::Learner>> {
+        Some(Box::new(Clone::new(model.clone(), d)))
+    };
     let opts = gaitd_expert::collect::CollectOptions {
         make_learner: Some(&make),
-        steady: episodes / 2,
+        steady: size.episodes / 2,
         action_noise_std: noise,
         labels,
         ..Default::default()
     };
-    gaitd_expert::collect::collect_opts(dir, &size, seed, &gaitd_expert::ExpertConfig::default(), &opts)
-        .map_err(anyhow::Error::msg)?;
+    gaitd_expert::collect::collect_opts(dir, size, seed, expert, &opts).map_err(anyhow::Error::msg)?;
     Ok(())
 }
 

@@ -109,26 +109,28 @@ pub fn by_source(run: &Path, weights: &Path) -> Result<Vec<SourceError>> {
     let model = Model::new(&weights, PlannerConfig::realtime())?;
     let mut out = Vec::new();
     let mut all = Sums::default();
-    for r in 0.. {
-        let (name, dir) = if r == 0 {
-            ("expert".to_string(), run.join("data/expert"))
-        } else {
-            (format!("dagger-{r}"), run.join(format!("data/dagger-{r}")))
-        };
-        if !dir.exists() {
-            if r == 0 {
-                bail!("{}: no expert data", dir.display());
-            }
-            break;
-        }
+    // The run's sources in its order (the index seeds each one's split), as its report lists
+    // them; a source without labels (model data) has no action to score.
+    let sources: Vec<&str> = metrics["data"]
+        .as_array()
+        .map(|d| d.iter().filter_map(|x| x["source"].as_str()).collect())
+        .unwrap_or_default();
+    if sources.first() != Some(&"expert") {
+        bail!("report/metrics.json lists no expert data first");
+    }
+    for (r, name) in sources.into_iter().enumerate() {
+        let dir = run.join("data").join(name);
         let episodes = dataset::load(&dir, r)?;
+        if episodes.iter().all(|e| e.unlabelled) {
+            continue;
+        }
         let (_, val) = crate::targets::split(episodes.len(), holdout, crate::targets::split_seed(seed, r));
         let s = val
             .par_iter()
             .map(|&i| replay(&model, &episodes[i]))
             .reduce(Sums::default, Sums::add);
         all = all.add(s);
-        out.push(row(name, val.len(), &s));
+        out.push(row(name.to_string(), val.len(), &s));
     }
     let n: usize = out.iter().map(|r| r.episodes).sum();
     out.push(row("all".into(), n, &all));

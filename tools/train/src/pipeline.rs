@@ -64,6 +64,18 @@ pub struct Preset {
     /// runs from before it was its own field read 0).
     #[serde(default)]
     pub dagger_estimator_epochs: usize,
+    /// After the rounds and the final fit: episodes the final clone drives without the
+    /// expert's labels (its MPC does not run: about four times a labelled round's ticks per
+    /// second), half of them steady, for the planner's models only (0: none).
+    #[serde(default)]
+    pub model_data_episodes: usize,
+    /// Gaussian noise (action units) on what those episodes execute.
+    #[serde(default)]
+    pub model_data_noise: f64,
+    /// Under a deadline: the most seconds their collection may take; the DAgger rounds stop
+    /// early enough to leave them.
+    #[serde(default)]
+    pub model_data_s: f64,
     pub model_epochs: usize,
     pub batch: usize,
     /// Samples per epoch (0: all).
@@ -126,8 +138,16 @@ impl Preset {
                 bail!("preset field {field} must be {want}");
             }
         }
-        if !(self.expert_noise.is_finite() && (0.0..=1.0).contains(&self.expert_noise)) {
-            bail!("preset field expert_noise must be in [0, 1]");
+        for (field, v) in [
+            ("expert_noise", self.expert_noise),
+            ("model_data_noise", self.model_data_noise),
+        ] {
+            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                bail!("preset field {field} must be in [0, 1]");
+            }
+        }
+        if !(self.model_data_s.is_finite() && self.model_data_s >= 0.0) {
+            bail!("preset field model_data_s must be >= 0");
         }
         Ok(())
     }
@@ -162,6 +182,12 @@ impl Preset {
             // 4 and 24 in the committed chain; 2 and 16 fit `make train` in an hour (one pass:
             // 50.7 min, tools/train/results/make-train/).
             dagger_estimator_epochs: 2,
+            // Measured (results/experiments/dynamics-inputs/): 1 000 such episodes (2.4 M ticks,
+            // 9 min) took the dynamics' 6-step body-rate error from 0.60 to 0.51 and the joint
+            // velocities' from 0.57 to 0.44 of zero change. MPPI's σ.
+            model_data_episodes: 480,
+            model_data_noise: 0.2,
+            model_data_s: 300.0,
             model_epochs: 16,
             batch: 512,
             samples_per_epoch: 150_000,
@@ -188,6 +214,7 @@ impl Preset {
                 dagger_epochs: 3,
                 final_policy_epochs: 0,
                 dagger_estimator_epochs: 3,
+                model_data_episodes: 48,
                 model_epochs: 4,
                 check_random: 4,
                 ..full
@@ -207,6 +234,7 @@ impl Preset {
                 dagger_epochs: 1,
                 final_policy_epochs: 1,
                 dagger_estimator_epochs: 1,
+                model_data_episodes: 2,
                 model_epochs: 1,
                 batch: 64,
                 patience: 1,
@@ -297,9 +325,10 @@ pub struct DeadlineStop {
 const TAIL_IN_ROUNDS: f64 = 4.0;
 
 /// Whether one more DAgger round and the stages after the rounds fit in the `left_s` seconds
-/// before the deadline, judged by the last round's time.
-fn another_round_fits(left_s: f64, last_round_s: f64) -> bool {
-    left_s >= last_round_s * (1.0 + TAIL_IN_ROUNDS)
+/// before the deadline, judged by the last round's time, `reserve_s` of them kept for the
+/// model data.
+fn another_round_fits(left_s: f64, last_round_s: f64, reserve_s: f64) -> bool {
+    left_s - reserve_s >= last_round_s * (1.0 + TAIL_IN_ROUNDS)
 }
 
 /// When each of the planner's models must stop fitting, of the `left_s` seconds before the
@@ -491,11 +520,12 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig, deadline: Option<Syste
     let mut last_round_s = 0.0;
     for r in 1..=p.dagger_rounds {
         if let Some(at) = deadline {
-            if r > 1 && !another_round_fits(seconds_left(at), last_round_s) {
+            if r > 1 && !another_round_fits(seconds_left(at), last_round_s, p.model_data_reserve_s()) {
                 eprintln!(
-                    "deadline: {} of {} DAgger rounds ({last_round_s:.0} s the last; the stages after the rounds take about {TAIL_IN_ROUNDS} rounds' time)",
+                    "deadline: {} of {} DAgger rounds ({last_round_s:.0} s the last; the stages after the rounds take about {TAIL_IN_ROUNDS} rounds' time and {:.0} s of model data)",
                     r - 1,
-                    p.dagger_rounds
+                    p.dagger_rounds,
+                    p.model_data_reserve_s()
                 );
                 break;
             }
@@ -519,7 +549,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig, deadline: Option<Syste
             fits_cut: Vec::new(),
         }),
     };
-    finish(out, p, l, so_far, &check, clock, t0, deadline)
+    finish(out, p, expert, l, so_far, &check, clock, t0, deadline, true)
 }
 
 /// What the DAgger rounds carry from one round to the next.
@@ -660,6 +690,75 @@ impl Check {
     }
 }
 
+/// Episodes per dataset of the model-data stage: under a deadline it stops between them.
+const MODEL_DATA_CHUNK: usize = 48;
+
+/// The model-data stage: `p.model_data_episodes` episodes that `clone` drives without labels,
+/// in datasets `data/model-R` numbered on from the data sources (R is each one's index, as a
+/// round's, so a refit splits them the same way), each added to `corpus` with the estimator's
+/// estimates filled in. With `until`, no dataset starts that the last one's time says would
+/// end after it.
+fn collect_model_data(
+    out: &Path,
+    p: &Preset,
+    expert: &ExpertConfig,
+    clone: &Dreamer,
+    corpus: &mut Corpus,
+    data: &mut Vec<DataSummary>,
+    until: Option<Instant>,
+) -> Result<()> {
+    let estimator = Estimator::new(&clone.estimator, &clone.manifest.normalisation, Kernel::best())?;
+    let (mut done, mut last_s) = (0, 0.0);
+    while done < p.model_data_episodes {
+        if let Some(u) = until {
+            if Instant::now() + std::time::Duration::from_secs_f64(last_s) > u {
+                eprintln!(
+                    "deadline: {done} of {} model-data episodes ({:.0} s allowed)",
+                    p.model_data_episodes, p.model_data_s
+                );
+                break;
+            }
+        }
+        let t = Instant::now();
+        let r = data.len();
+        let size = CollectSize {
+            episodes: (p.model_data_episodes - done).min(MODEL_DATA_CHUNK),
+            episode_s: p.dagger_episode_s,
+            episodes_per_shard: 8,
+            segment_s: p.segment_s,
+        };
+        let source = format!("model-{r}");
+        let dir = out.join("data").join(&source);
+        dagger::collect_clone_sized(
+            &dir,
+            clone,
+            &size,
+            p.model_data_noise,
+            p.seed + 7000 + r as u64,
+            false,
+            expert,
+        )?;
+        let mut new = dataset::load(&dir, r)?;
+        crate::frames::fill_episode_estimates(&estimator, &mut new);
+        data.push(summary(&source, &new));
+        corpus.extend(new, p.holdout, targets::split_seed(p.seed, r));
+        done += size.episodes;
+        last_s = t.elapsed().as_secs_f64();
+    }
+    Ok(())
+}
+
+impl Preset {
+    /// The seconds the rounds leave for the model-data stage under a deadline.
+    fn model_data_reserve_s(&self) -> f64 {
+        if self.model_data_episodes > 0 {
+            self.model_data_s
+        } else {
+            0.0
+        }
+    }
+}
+
 /// What the stages before `finish` measured (from this run, or from the run `refit` fits on).
 struct SoFar {
     estimator: TermMetrics,
@@ -671,29 +770,31 @@ struct SoFar {
 }
 
 /// The stages after the DAgger rounds, shared by `run` and `refit`: the policy's final fit on
-/// the aggregate, the planner's models on everything, export and report. With a `deadline`,
-/// the planner's models stop fitting at their shares of the time left.
+/// the aggregate, the model data (if `model_data`), the planner's models on everything, export
+/// and report. With a `deadline`, the model data takes at most its preset seconds and the
+/// planner's models stop fitting at their shares of the time left.
 #[allow(clippy::too_many_arguments)]
 fn finish(
     out: &Path,
     p: &Preset,
+    expert: &ExpertConfig,
     l: Learning,
     mut so_far: SoFar,
     check: &Check,
     mut clock: Clock,
     t0: Instant,
     deadline: Option<SystemTime>,
+    model_data: bool,
 ) -> Result<Metrics> {
     let Learning {
-        corpus,
+        mut corpus,
         policy_net,
         mut policy,
         estimator_net,
-        data,
+        mut data,
         mut rounds,
         ..
     } = l;
-    let corpus = &corpus;
     let ck = |n: &str| out.join("checkpoints").join(format!("{n}.safetensors"));
     // 5. The policy on the whole aggregate once more: every round so far trained a few epochs
     // on a growing set, so the last round's data was seen least.
@@ -706,7 +807,7 @@ fn finish(
         };
         let opts = policy_opts(p, p.final_policy_epochs, lr, p.seed + 500);
         let (next, pm) = roles::train_policy(
-            corpus,
+            &corpus,
             net,
             &opts,
             p.policy_input_noise,
@@ -717,13 +818,25 @@ fn finish(
         rounds.push(Round {
             round: r,
             final_fit: true,
-            success: check.run(p, corpus, &policy, &estimator_net, r)?,
+            success: check.run(p, &corpus, &policy, &estimator_net, r)?,
             policy: pm,
         });
         clock.lap(&format!("closed-loop check {r}"));
     }
 
-    // 6. The planner's models, on everything.
+    // 6. Data for the planner's models that needs no label: the final policy drives.
+    if model_data && p.model_data_episodes > 0 {
+        // Its seconds, and never more than half of what is left for it and the models.
+        let until = deadline.map(|d| {
+            Instant::now() + std::time::Duration::from_secs_f64(p.model_data_s.min(0.5 * seconds_left(d)))
+        });
+        let clone = clone_dreamer(p, &corpus, &policy, &estimator_net)?;
+        collect_model_data(out, p, expert, &clone, &mut corpus, &mut data, until)?;
+        clock.lap("model data");
+    }
+    let corpus = &corpus;
+
+    // 7. The planner's models, on everything.
     let train_eps: Vec<&Episode> = corpus.train.iter().map(|&i| &corpus.episodes[i]).collect();
     let raw: Vec<[f32; TERMS]> = train_eps
         .iter()
@@ -766,7 +879,7 @@ fn finish(
         }
     }
 
-    // 7. Export and report.
+    // 8. Export and report.
     let (final_r2, final_rmse) = roles::estimate_error(corpus);
     let mut metrics = Metrics {
         preset: p.clone(),
@@ -804,7 +917,7 @@ fn finish(
 }
 
 /// `gaitd-train refit`: the stages after the DAgger rounds (the policy's final fit, the
-/// planner's models, export, report) again, with preset `p`, on the data and the networks of
+/// model data if the run has none, the planner's models, export, report) again, with preset `p`, on the data and the networks of
 /// the finished run in `run`, into a new directory `out` (written whole or not at all). The
 /// run's episodes get its final estimator's estimates and its normalisation, as its last round
 /// left them, so the models fit on what the run's own last stages saw. With `more_rounds`,
@@ -896,6 +1009,8 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
     let expert = gaitd_expert::collect::read_manifest(&run.join("data/expert"))
         .map_err(anyhow::Error::msg)?
         .expert;
+    // The run's model data is reused; a run without gets the preset's.
+    let has_model_data = l.data.iter().any(|d| d.source.starts_with("model-"));
     let first = l.data.len();
     for r in first..first + more_rounds {
         dagger_round(&partial, p, &expert, r, &mut l, &check, &mut clock)?;
@@ -916,7 +1031,18 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
         // The run's rounds, as its deadline left them.
         deadline: old.deadline,
     };
-    let m = finish(&partial, p, l, so_far, &check, clock, t0, None)?;
+    let m = finish(
+        &partial,
+        p,
+        &expert,
+        l,
+        so_far,
+        &check,
+        clock,
+        t0,
+        None,
+        !has_model_data,
+    )?;
     std::fs::rename(&partial, out).with_context(|| format!("{} → {}", partial.display(), out.display()))?;
     Ok(m)
 }
@@ -967,10 +1093,24 @@ mod tests {
     #[test]
     fn a_round_starts_only_if_it_and_the_stages_after_it_fit() {
         // 100 s rounds: the round and about four rounds' worth of the planner's models.
-        assert!(another_round_fits(500.0, 100.0));
-        assert!(!another_round_fits(499.0, 100.0));
-        assert!(!another_round_fits(0.0, 1.0));
-        assert!(another_round_fits(0.0, 0.0));
+        assert!(another_round_fits(500.0, 100.0, 0.0));
+        assert!(!another_round_fits(499.0, 100.0, 0.0));
+        assert!(!another_round_fits(0.0, 1.0, 0.0));
+        assert!(another_round_fits(0.0, 0.0, 0.0));
+        // The model data's seconds are kept too, and only when the preset collects any.
+        let full = Preset::by_name("full").unwrap();
+        assert!(full.model_data_reserve_s() > 0.0);
+        assert!(!another_round_fits(500.0, 100.0, full.model_data_reserve_s()));
+        assert!(another_round_fits(
+            500.0 + full.model_data_s,
+            100.0,
+            full.model_data_reserve_s()
+        ));
+        let none = Preset {
+            model_data_episodes: 0,
+            ..full
+        };
+        assert_eq!(none.model_data_reserve_s(), 0.0);
         // A deadline already passed leaves no time, never a negative one.
         assert_eq!(seconds_left(UNIX_EPOCH), 0.0);
         let hour = SystemTime::now() + std::time::Duration::from_secs(3600);
@@ -1002,6 +1142,25 @@ mod tests {
         std::fs::write(&file, toml::to_string(&bad).unwrap()).unwrap();
         let e = format!("{:#}", Preset::load(file.to_str().unwrap()).unwrap_err());
         assert!(e.contains("preset field holdout must be in (0, 1)"), "{e}");
+        for (bad, field) in [
+            (
+                Preset {
+                    model_data_noise: -0.1,
+                    ..full.clone()
+                },
+                "model_data_noise must be in [0, 1]",
+            ),
+            (
+                Preset {
+                    model_data_s: f64::NAN,
+                    ..full.clone()
+                },
+                "model_data_s must be >= 0",
+            ),
+        ] {
+            let e = format!("{:#}", bad.validate().unwrap_err());
+            assert!(e.contains(field), "{e}");
+        }
         let bad = Preset {
             dagger_steady_episodes: full.dagger_episodes + 1,
             ..full.clone()
