@@ -34,6 +34,8 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
         report.contains("| model-2 | 2 |") && report.contains("| model data |"),
         "{report}"
     );
+    // The dynamics' held-out errors also without the model data, to compare with runs before it.
+    assert!(report.contains("with the expert's labels only"), "{report}");
     let model_data = std::fs::read_to_string(out.join("data/model-2/dataset.toml")).unwrap();
     assert!(model_data.contains("labelled = false"), "{model_data}");
     // The held-out rollouts are scored as the planner rolls out: the velocity slot from the

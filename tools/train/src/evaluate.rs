@@ -120,10 +120,13 @@ pub fn by_source(run: &Path, weights: &Path) -> Result<Vec<SourceError>> {
     }
     for (r, name) in sources.into_iter().enumerate() {
         let dir = run.join("data").join(name);
-        let episodes = dataset::load(&dir, r)?;
-        if episodes.iter().all(|e| e.unlabelled) {
+        if !gaitd_expert::collect::read_manifest(&dir)
+            .map_err(anyhow::Error::msg)?
+            .labelled
+        {
             continue;
         }
+        let episodes = dataset::load(&dir, r)?;
         let (_, val) = crate::targets::split(episodes.len(), holdout, crate::targets::split_seed(seed, r));
         let s = val
             .par_iter()

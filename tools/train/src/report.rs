@@ -115,22 +115,32 @@ pub fn markdown(m: &Metrics) -> String {
         );
     }
     let d = &m.dynamics;
-    let _ = writeln!(
-        s,
-        "\n## Dynamics (held out; RMS error in units of each slot's std)\n\n| slots | 1 step | zero change | {h} steps open loop | zero change | ratio |\n|---|---|---|---|---|---|",
-        h = d.horizon
-    );
-    for g in &d.groups {
+    let table = |s: &mut String, groups: &[crate::roles::GroupError]| {
         let _ = writeln!(
             s,
-            "| {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} |",
-            g.group,
-            g.one_step,
-            g.one_step_zero_change,
-            g.multi_step,
-            g.multi_step_zero_change,
-            g.multi_step / g.multi_step_zero_change.max(1e-12)
+            "| slots | 1 step | zero change | {h} steps open loop | zero change | ratio |\n|---|---|---|---|---|---|",
+            h = d.horizon
         );
+        for g in groups {
+            let _ = writeln!(
+                s,
+                "| {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} |",
+                g.group,
+                g.one_step,
+                g.one_step_zero_change,
+                g.multi_step,
+                g.multi_step_zero_change,
+                g.multi_step / g.multi_step_zero_change.max(1e-12)
+            );
+        }
+    };
+    s.push_str("\n## Dynamics (held out; RMS error in units of each slot's std)\n\n");
+    table(&mut s, &d.groups);
+    if !d.groups_labelled.is_empty() {
+        s.push_str(
+            "\nThe held-out episodes with the expert's labels only (the expert's and the DAgger rounds', without the model data):\n\n",
+        );
+        table(&mut s, &d.groups_labelled);
     }
     if d.groups
         .iter()

@@ -277,6 +277,10 @@ pub struct DynamicsMetrics {
     /// Per physical slot group: held-out RMS error in units of each slot's std, one step and
     /// `horizon` steps open loop, and the same for the zero-change predictor.
     pub groups: Vec<GroupError>,
+    /// The same over the held-out episodes with the expert's labels only (the expert's and the
+    /// rounds'), when other held-out episodes (model data) have none; empty otherwise.
+    #[serde(default)]
+    pub groups_labelled: Vec<GroupError>,
     pub curve: Curve,
 }
 
@@ -384,8 +388,9 @@ pub fn train_dynamics(
     if estimator.is_some() {
         groups.push((DYNAMICS_OWN_VELOCITY, slot::BASE_LIN_VEL));
     }
-    let mut sums = vec![[0f64; 4]; groups.len()];
-    let mut count = 0usize;
+    // Per source kind (labelled, model data): the report shows both together and the first.
+    let mut sums = [vec![[0f64; 4]; groups.len()], vec![[0f64; 4]; groups.len()]];
+    let mut count = [0usize; 2];
     let all: Vec<usize> = (0..va.len()).collect();
     for chunk in all.chunks(4096) {
         let (os, acts) = gather(&va, chunk)?;
@@ -425,6 +430,11 @@ pub fn train_dynamics(
                 let t: Vec<f32> = os[k + 1].flatten_all()?.to_vec1()?;
                 let col = if k == 0 { 0 } else { 2 };
                 for r in 0..chunk.len() {
+                    let kind = c.episodes[va[chunk[r]].0].unlabelled as usize;
+                    if k == 0 {
+                        count[kind] += 1;
+                    }
+                    let sums = &mut sums[kind];
                     for (g, (name, range)) in groups.iter().enumerate() {
                         let pred = if *name == DYNAMICS_OWN_VELOCITY { &own } else { &p };
                         for j in range.clone() {
@@ -435,7 +445,7 @@ pub fn train_dynamics(
                     }
                 }
                 if h == 1 {
-                    for g in sums.iter_mut() {
+                    for g in sums.iter_mut().flatten() {
                         g[2] = g[0];
                         g[3] = g[1];
                     }
@@ -443,28 +453,41 @@ pub fn train_dynamics(
             }
             o = next;
         }
-        count += chunk.len();
     }
-    let groups = groups
+    let errors = |sums: &[[f64; 4]], count: usize| -> Vec<GroupError> {
+        groups
+            .iter()
+            .zip(sums)
+            .map(|((name, r), s)| {
+                let n = (count * r.len()).max(1) as f64;
+                GroupError {
+                    group: name.to_string(),
+                    one_step: (s[0] / n).sqrt(),
+                    one_step_zero_change: (s[1] / n).sqrt(),
+                    multi_step: (s[2] / n).sqrt(),
+                    multi_step_zero_change: (s[3] / n).sqrt(),
+                }
+            })
+            .collect()
+    };
+    let both: Vec<[f64; 4]> = sums[0]
         .iter()
-        .zip(&sums)
-        .map(|((name, r), s)| {
-            let n = (count * r.len()).max(1) as f64;
-            GroupError {
-                group: name.to_string(),
-                one_step: (s[0] / n).sqrt(),
-                one_step_zero_change: (s[1] / n).sqrt(),
-                multi_step: (s[2] / n).sqrt(),
-                multi_step_zero_change: (s[3] / n).sqrt(),
-            }
-        })
+        .zip(&sums[1])
+        .map(|(a, b)| std::array::from_fn(|i| a[i] + b[i]))
         .collect();
+    let groups_labelled = if count[1] > 0 {
+        errors(&sums[0], count[0])
+    } else {
+        Vec::new()
+    };
+    let groups = errors(&both, count[0] + count[1]);
     let netw = net.export("dynamics", &dstd, &dmean)?;
     Ok((
         netw,
         DynamicsMetrics {
             horizon: h,
             groups,
+            groups_labelled,
             curve,
         },
     ))
