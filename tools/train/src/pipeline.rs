@@ -331,11 +331,13 @@ fn another_round_fits(left_s: f64, last_round_s: f64, reserve_s: f64) -> bool {
     left_s - reserve_s >= last_round_s * (1.0 + TAIL_IN_ROUNDS)
 }
 
-/// When each of the planner's models must stop fitting, of the `left_s` seconds before the
-/// deadline: their shares of the stages after the rounds in the `full` pass on the Zen 3
-/// (dynamics 339 s, reward 41, value 15 of 395).
+/// When each of the planner's models must stop fitting (reward, value, dynamics: the cheap
+/// fits first, so a short tail cuts the dynamics' epochs, not theirs), of the `left_s` seconds
+/// before the deadline. Measured on the AMD EPYC family 23 with the model data: reward 5.6 s
+/// and value 5.2 s an epoch (16 and about 9 epochs: 10 and 5 % of the 950 s the fits had),
+/// the dynamics 44-56 s an epoch and then 147 s of held-out scoring, which the last 15 % keep.
 fn model_fit_ends(now: Instant, left_s: f64) -> [Instant; 3] {
-    [0.85, 0.95, 1.0].map(|share| now + std::time::Duration::from_secs_f64(left_s * share))
+    [0.12, 0.2, 0.85].map(|share| now + std::time::Duration::from_secs_f64(left_s * share))
 }
 
 fn seconds_left(deadline: SystemTime) -> f64 {
@@ -852,21 +854,21 @@ fn finish(
         stop_at: ends.map(|e| e[i]),
         ..opts
     };
+    let (reward, rm) = roles::train_reward(corpus, &ret, &p.hidden, &until(0), Some(&ck("reward")))?;
+    clock.lap("reward");
+    let (value, vm) = roles::train_value(corpus, &ret, &p.hidden, &until(1), Some(&ck("value")))?;
+    clock.lap("value");
     // Scored as the planner rolls out: the estimator fills the rolled-out velocity.
     let estimator = Estimator::new(&estimator_net, &normalisation(corpus), Kernel::best())?;
     let (dynamics, dm) = roles::train_dynamics(
         corpus,
         &p.hidden,
         p.horizon,
-        &until(0),
+        &until(2),
         Some(&ck("dynamics")),
         Some(&estimator),
     )?;
     clock.lap("dynamics");
-    let (reward, rm) = roles::train_reward(corpus, &ret, &p.hidden, &until(1), Some(&ck("reward")))?;
-    clock.lap("reward");
-    let (value, vm) = roles::train_value(corpus, &ret, &p.hidden, &until(2), Some(&ck("value")))?;
-    clock.lap("value");
     if let Some(d) = so_far.deadline.as_mut().filter(|_| deadline.is_some()) {
         for (name, c) in [
             ("dynamics", &dm.curve),
@@ -1115,11 +1117,12 @@ mod tests {
         assert_eq!(seconds_left(UNIX_EPOCH), 0.0);
         let hour = SystemTime::now() + std::time::Duration::from_secs(3600);
         assert!((seconds_left(hour) - 3600.0).abs() < 60.0);
-        // The planner's models share what is left in order, the last ending at the deadline.
+        // The planner's models share what is left in order: reward, value, dynamics.
         let now = Instant::now();
-        let [d, r, v] = model_fit_ends(now, 100.0);
-        assert!(now < d && d < r && r < v);
-        assert_eq!(v - now, std::time::Duration::from_secs(100));
+        let [r, v, d] = model_fit_ends(now, 100.0);
+        assert!(now < r && r < v && v < d);
+        // The dynamics' held-out scoring after its last epoch keeps the rest.
+        assert_eq!(d - now, std::time::Duration::from_secs(85));
         assert_eq!(model_fit_ends(now, 0.0), [now; 3]);
     }
 
