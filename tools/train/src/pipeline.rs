@@ -183,8 +183,9 @@ impl Preset {
             // 50.7 min, tools/train/results/make-train/).
             dagger_estimator_epochs: 2,
             // Measured (results/experiments/dynamics-inputs/): 1 000 such episodes (2.4 M ticks,
-            // 9 min) took the dynamics' 6-step body-rate error from 0.60 to 0.51 and the joint
-            // velocities' from 0.57 to 0.44 of zero change. MPPI's σ.
+            // 9 min) beside 148 k labelled took the dynamics' 6-step body-rate error from 0.60
+            // to 0.51 of zero change; beside the hour's 650 k labelled, 822 k changed the
+            // labelled held-out errors by under 0.01 (results/make-train/). MPPI's σ.
             model_data_episodes: 480,
             model_data_noise: 0.2,
             model_data_s: 300.0,
