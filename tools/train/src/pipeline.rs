@@ -152,6 +152,15 @@ impl Preset {
         Ok(())
     }
 
+    /// The seconds the rounds leave for the model-data stage under a deadline.
+    fn model_data_reserve_s(&self) -> f64 {
+        if self.model_data_episodes > 0 {
+            self.model_data_s
+        } else {
+            0.0
+        }
+    }
+
     pub fn by_name(name: &str) -> Result<Preset> {
         let full = Preset {
             name: "full".into(),
@@ -749,17 +758,6 @@ fn collect_model_data(
         last_s = t.elapsed().as_secs_f64();
     }
     Ok(())
-}
-
-impl Preset {
-    /// The seconds the rounds leave for the model-data stage under a deadline.
-    fn model_data_reserve_s(&self) -> f64 {
-        if self.model_data_episodes > 0 {
-            self.model_data_s
-        } else {
-            0.0
-        }
-    }
 }
 
 /// What the stages before `finish` measured (from this run, or from the run `refit` fits on).
