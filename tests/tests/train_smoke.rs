@@ -76,6 +76,54 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
         "replayed {replayed} against trained {trained}\n{}",
         eval.stdout
     );
+    // The exported dynamics scored on the run's held-out episodes, as the planner rolls out,
+    // give the errors the training measured with its own net on the same rollouts.
+    let scored = dir.path("scored");
+    let scored_s = scored.display().to_string();
+    let sd = Proc::spawn(
+        "gaitd-train",
+        &["score-dynamics", "--run", &out_s, "--out", &scored_s],
+    )
+    .wait(Duration::from_secs(120));
+    sd.assert_success();
+    let h: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(scored.join("dynamics_held_out.json")).unwrap())
+            .unwrap();
+    let (got, want) = (
+        h["all"].as_array().unwrap(),
+        metrics["dynamics"]["groups"].as_array().unwrap(),
+    );
+    assert_eq!(got.len(), want.len(), "{}", sd.stdout);
+    for (g, w) in got.iter().zip(want) {
+        assert_eq!(g["group"], w["group"]);
+        for k in ["one_step", "multi_step", "multi_step_zero_change"] {
+            let (a, b) = (g[k].as_f64().unwrap(), w[k].as_f64().unwrap());
+            assert!(
+                b.is_finite() && (a - b).abs() <= 1e-3 * b.abs().max(1e-3),
+                "{} {k}: scored {a}, trained {b}\n{}",
+                g["group"],
+                sd.stdout
+            );
+        }
+    }
+    assert!(h["starts"][1].as_u64().unwrap() > 0, "{}", sd.stdout);
+    assert!(sd.stdout.contains("## Model data"), "{}", sd.stdout);
+    let bad = Proc::spawn(
+        "gaitd-train",
+        &[
+            "score-dynamics",
+            "--run",
+            &out_s,
+            "--weights",
+            &dir.path("nothing").display().to_string(),
+            "--out",
+            &dir.path("unscored").display().to_string(),
+        ],
+    )
+    .wait(Duration::from_secs(60));
+    assert_eq!(bad.status.and_then(|s| s.code()), Some(1), "{}", bad.stderr);
+    assert!(bad.stderr.contains("nothing"), "{}", bad.stderr);
+    assert!(!dir.path("unscored").exists());
     let missing = Proc::spawn(
         "gaitd-train",
         &["evaluate", "--run", &dir.path("nothing").display().to_string()],

@@ -1,5 +1,5 @@
-//! The clone in closed loop through the real processes: `gaitd --mode policy` beside
-//! `gaitd-sim --lockstep` over shared memory, one scenario per cell (lying start, stand,
+//! The clone (or the planner) in closed loop through the real processes: `gaitd --mode policy`
+//! (or `--mode mppi` with a planner profile) beside `gaitd-sim --lockstep` over shared memory, one scenario per cell (lying start, stand,
 //! WALK with a fixed gait, the speed ramped at 1 m/s², then a measured window), two pairs at
 //! a time. Each cell is judged from the simulator's episode log, as the expert's evaluation
 //! judges its episodes (same fall rule, heading-frame speed, CoT = mean Σ|τ·q̇| / (m·g·v̄)).
@@ -19,6 +19,55 @@ use serde::Serialize;
 pub const WALK_AT_S: f64 = 4.0;
 pub const ACCEL: f64 = 1.0;
 pub const SETTLE_S: f64 = 1.5;
+
+/// What drives the robot in the cells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+pub enum Driver {
+    /// `gaitd --mode policy`: the cloned policy.
+    Policy,
+    /// `gaitd --mode mppi --profile realtime`.
+    MppiRealtime,
+    /// `gaitd --mode mppi --profile paper` (the paper's budget; slow where the CPU is).
+    MppiPaper,
+}
+
+impl Driver {
+    fn daemon_args(self) -> &'static [&'static str] {
+        match self {
+            Driver::Policy => &["--mode", "policy"],
+            Driver::MppiRealtime => &["--mode", "mppi", "--profile", "realtime"],
+            Driver::MppiPaper => &["--mode", "mppi", "--profile", "paper"],
+        }
+    }
+
+    /// The daemon config a cell runs without `--config` (from the workspace root, as the
+    /// expert's results): the planner's as `gaitd-demo` runs it on the trained weights
+    /// (`tools/demo/mppi-trained.toml`: with the profile's own sampling the trot falls within
+    /// a second of WALK); none for the clone.
+    pub fn default_config(self) -> Option<PathBuf> {
+        match self {
+            Driver::Policy => None,
+            Driver::MppiRealtime | Driver::MppiPaper => Some(PathBuf::from("tools/demo/mppi-trained.toml")),
+        }
+    }
+
+    /// The report's name for it.
+    fn label(self) -> &'static str {
+        match self {
+            Driver::Policy => "clone",
+            Driver::MppiRealtime | Driver::MppiPaper => "mppi",
+        }
+    }
+}
+
+/// The daemon every cell runs: what drives, its config (none: the daemon's defaults) and
+/// weights.
+#[derive(Debug, Clone, Copy)]
+pub struct Daemon<'a> {
+    pub driver: Driver,
+    pub config: Option<&'a Path>,
+    pub weights: &'a Path,
+}
 
 #[derive(Debug, Clone, Serialize)]
 pub struct CellSpec {
@@ -147,7 +196,7 @@ fn judge(csv: &str, spec: &CellSpec, mass: f64) -> Result<CellResult> {
 /// Runs one cell's pair of processes in `dir`; returns the verdict.
 fn run_cell(
     bin: &Path,
-    weights: &Path,
+    setup: &Daemon,
     spec: &CellSpec,
     dir: &Path,
     tag: usize,
@@ -174,13 +223,19 @@ fn run_cell(
             "--lockstep",
             "--prefix",
             &prefix,
-            "--mode",
-            "policy",
             "--max-ticks",
             &ticks.to_string(),
-            "--weights",
         ])
-        .arg(weights)
+        .args(setup.driver.daemon_args())
+        .args(
+            setup
+                .config
+                .map(|c| ["--config".as_ref(), c.as_os_str()])
+                .into_iter()
+                .flatten(),
+        )
+        .arg("--weights")
+        .arg(setup.weights)
         .stdout(Stdio::null())
         .stderr(std::fs::File::create(&daemon_log)?)
         .spawn()
@@ -264,7 +319,7 @@ pub fn cells(speeds: &[f64], random: usize, window_s: f64, seed: u64) -> Vec<Cel
 /// Runs every cell, `parallel` pairs at a time.
 pub fn run(
     bin: &Path,
-    weights: &Path,
+    daemon: &Daemon,
     specs: &[CellSpec],
     work: &Path,
     parallel: usize,
@@ -281,7 +336,7 @@ pub fn run(
                 if i >= specs.len() {
                     break;
                 }
-                let r = run_cell(bin, weights, &specs[i], work, i, mass);
+                let r = run_cell(bin, daemon, &specs[i], work, i, mass);
                 bar.inc(1);
                 if let Ok(mut v) = results.lock() {
                     v[i] = Some(r);
@@ -347,18 +402,30 @@ pub fn expert_grid(csv: &Path) -> Result<Vec<ExpertCell>> {
 }
 
 /// The report: the grid beside the expert's, and the random gaits' survival.
-pub fn markdown(cells: &[Cell], expert: &[ExpertCell], weights: &Path, cpu: &str) -> String {
+pub fn markdown(cells: &[Cell], expert: &[ExpertCell], daemon: &Daemon, cpu: &str) -> String {
+    let Daemon {
+        driver,
+        config,
+        weights,
+    } = *daemon;
     let mut s = String::new();
+    let (title, gait) = match driver {
+        Driver::Policy => ("The cloned policy", "a fixed gait"),
+        Driver::MppiRealtime | Driver::MppiPaper => (
+            "The MPPI planner",
+            "the gait commanded (each plan's starting gait; the planner chooses the gait it sends)",
+        ),
+    };
+    let _ = writeln!(s, "# {title} in closed loop through the real processes\n");
     let _ = writeln!(
         s,
-        "# The cloned policy in closed loop through the real processes\n"
-    );
-    let _ = writeln!(
-        s,
-        "`gaitd --mode policy --lockstep` beside `gaitd-sim --lockstep`, weights `{}`, machine {cpu}. Lying start, stand, WALK at {WALK_AT_S} s with a fixed gait, speed ramped at {ACCEL} m/s², {SETTLE_S} s to settle, then the window. Expert: `tools/expert/results/expert_eval.csv` (torque drive).\n",
+        "`gaitd {}{} --lockstep` beside `gaitd-sim --lockstep`, weights `{}`, machine {cpu}. Lying start, stand, WALK at {WALK_AT_S} s with {gait}, speed ramped at {ACCEL} m/s², {SETTLE_S} s to settle, then the window. Expert: `tools/expert/results/expert_eval.csv` (torque drive).\n",
+        driver.daemon_args().join(" "),
+        config.map_or(String::new(), |c| format!(" --config {}", c.display())),
         weights.display()
     );
-    s.push_str("| gait | speed | clone fell | clone vx err | expert fell | expert vx err | ratio | clone CoT | expert CoT |\n|---|---|---|---|---|---|---|---|---|\n");
+    let l = driver.label();
+    let _ = writeln!(s, "| gait | speed | {l} fell | {l} vx err | expert fell | expert vx err | ratio | {l} CoT | expert CoT |\n|---|---|---|---|---|---|---|---|---|");
     for c in cells.iter().filter(|c| c.spec.name != "random") {
         let e = expert
             .iter()

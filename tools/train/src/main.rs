@@ -89,6 +89,13 @@ enum Cmd {
         /// The expert's results to compare with.
         #[arg(long, default_value = "tools/expert/results/expert_eval.csv")]
         expert_csv: PathBuf,
+        /// What drives the robot.
+        #[arg(long, value_enum, default_value_t = closed_loop::Driver::Policy)]
+        driver: closed_loop::Driver,
+        /// Daemon config (TOML) for every cell. Default for the planner: gaitd-demo's
+        /// (tools/demo/mppi-trained.toml); none for the clone.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// A finished run's held-out episodes, per data source (expert, each DAgger round), replayed
     /// through the planner crate's policy path: action error / variance and the estimator's
@@ -100,6 +107,17 @@ enum Cmd {
         /// Default: the run's own weights/.
         #[arg(long)]
         weights: Option<PathBuf>,
+    },
+    /// The dynamics of a weights directory (default: the run's own) on a finished run's
+    /// held-out episodes, rolled out as the planner does: all of them, those with labels and
+    /// the model data apart. Writes dynamics_held_out.{md,json} into --out.
+    ScoreDynamics {
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -118,7 +136,24 @@ fn evaluate(run: &Path, weights: Option<PathBuf>) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn score_dynamics(run: &Path, weights: Option<PathBuf>, out: &Path) -> anyhow::Result<()> {
+    let h = pipeline::score_dynamics(run, weights.as_deref())?;
+    let weights = weights.unwrap_or_else(|| run.join("weights"));
+    let md = gaitd_train::report::held_out_dynamics_markdown(&h, run, &weights);
+    std::fs::create_dir_all(out).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
+    gaitd_expert::write_atomic(
+        &out.join("dynamics_held_out.json"),
+        serde_json::to_string_pretty(&h)?.as_bytes(),
+    )
+    .and_then(|_| gaitd_expert::write_atomic(&out.join("dynamics_held_out.md"), md.as_bytes()))
+    .map_err(anyhow::Error::msg)?;
+    print!("{md}");
+    Ok(())
+}
+
 fn closed_loop(
+    driver: closed_loop::Driver,
+    config: Option<&Path>,
     weights: &Path,
     out: &Path,
     specs: &[closed_loop::CellSpec],
@@ -126,13 +161,21 @@ fn closed_loop(
     expert_csv: &Path,
 ) -> anyhow::Result<()> {
     gaitd_weights::load(weights).map_err(|e| anyhow::anyhow!("weights {}: {e}", weights.display()))?;
+    if let Some(c) = config {
+        std::fs::metadata(c).map_err(|e| anyhow::anyhow!("--config {}: {e}", c.display()))?;
+    }
     let expert = closed_loop::expert_grid(expert_csv)?;
     std::fs::create_dir_all(out)?;
     let work = out.join("work");
     let t = std::time::Instant::now();
-    let cells = closed_loop::run(&closed_loop::bin_dir()?, weights, specs, &work, parallel)?;
+    let daemon = closed_loop::Daemon {
+        driver,
+        config,
+        weights,
+    };
+    let cells = closed_loop::run(&closed_loop::bin_dir()?, &daemon, specs, &work, parallel)?;
     let _ = std::fs::remove_dir_all(&work);
-    let mut md = closed_loop::markdown(&cells, &expert, weights, &gaitd_train::report::cpu());
+    let mut md = closed_loop::markdown(&cells, &expert, &daemon, &gaitd_train::report::cpu());
     md.push_str(&format!(
         "\n{} cells in {:.1} min, {parallel} pairs at a time.\n",
         cells.len(),
@@ -206,6 +249,13 @@ fn main() -> ExitCode {
                 ExitCode::from(1)
             }
         },
+        Cmd::ScoreDynamics { run, weights, out } => match score_dynamics(&run, weights, &out) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("gaitd-train: {e:#}");
+                ExitCode::from(1)
+            }
+        },
         Cmd::ClosedLoop {
             weights,
             out,
@@ -215,6 +265,8 @@ fn main() -> ExitCode {
             seed,
             parallel,
             expert_csv,
+            driver,
+            config,
         } => {
             if !(window.is_finite() && window > 0.0)
                 || speeds.iter().any(|v| !(v.is_finite() && (0.0..=3.0).contains(v)))
@@ -223,7 +275,16 @@ fn main() -> ExitCode {
                 return ExitCode::from(2);
             }
             let specs = closed_loop::cells(&speeds, random, window, seed);
-            match closed_loop(&weights, &out, &specs, parallel, &expert_csv) {
+            let config = config.or_else(|| driver.default_config());
+            match closed_loop(
+                driver,
+                config.as_deref(),
+                &weights,
+                &out,
+                &specs,
+                parallel,
+                &expert_csv,
+            ) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
                     eprintln!("gaitd-train: {e:#}");

@@ -327,6 +327,42 @@ pub fn new_net(sizes: &[usize]) -> Result<(VarMap, Mlp)> {
     Ok((vars, net))
 }
 
+/// A stored network as a candle module computing the same function (ELU hidden layers, an
+/// identity output, as every net of this crate is trained).
+pub fn from_network(net: &Network) -> Result<(VarMap, Mlp)> {
+    let last = net.layers.len().saturating_sub(1);
+    for (i, l) in net.layers.iter().enumerate() {
+        let want = if i == last {
+            Activation::Identity
+        } else {
+            Activation::Elu
+        };
+        anyhow::ensure!(
+            l.activation == want,
+            "network {} layer {i}: activation {:?}, this crate's nets have {want:?}",
+            net.name,
+            l.activation
+        );
+    }
+    anyhow::ensure!(!net.layers.is_empty(), "network {} has no layers", net.name);
+    let (vars, mlp) = new_net(&net.spec().sizes)?;
+    {
+        let data = vars
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+        for (i, l) in net.layers.iter().enumerate() {
+            let var = |n: &str| {
+                data.get(&format!("{i}.{n}"))
+                    .with_context(|| format!("{} layer {i} {n}", net.name))
+            };
+            var("weight")?.set(&tensor(l.weight.clone(), l.outputs, l.inputs)?)?;
+            var("bias")?.set(&Tensor::from_vec(l.bias.clone(), l.outputs, &Device::Cpu)?)?;
+        }
+    }
+    Ok((vars, mlp))
+}
+
 /// A `[rows, cols]` tensor from a flat buffer.
 pub fn tensor(data: Vec<f32>, rows: usize, cols: usize) -> candle_core::Result<Tensor> {
     Tensor::from_vec(data, (rows, cols), &Device::Cpu)
@@ -360,6 +396,27 @@ mod tests {
             assert!((r[i] - want).abs() < 1e-5, "{i}: {} vs {want}", r[i]);
         }
         assert_eq!(n.spec().sizes, vec![5, 8, 3]);
+    }
+
+    #[test]
+    fn a_stored_network_back_in_candle_computes_the_same_function() {
+        let (_vars, net) = new_net(&[5, 8, 3]).unwrap();
+        let stored = net
+            .export("dynamics", &[2.0, 1.0, 0.5], &[1.0, 0.0, -1.0])
+            .unwrap();
+        let (_v, back) = from_network(&stored).unwrap();
+        let x: Vec<f32> = (0..5).map(|i| 0.7 - i as f32 * 0.4).collect();
+        let (want, got) = (stored.forward_reference(&x), predict(&back, &x, 5).unwrap());
+        for i in 0..3 {
+            assert!((want[i] - got[i]).abs() < 1e-5, "{i}: {} vs {}", got[i], want[i]);
+        }
+        let mut tanh = stored.clone();
+        tanh.layers[0].activation = Activation::Tanh;
+        let e = from_network(&tanh)
+            .err()
+            .expect("a tanh layer is refused")
+            .to_string();
+        assert!(e.contains("layer 0") && e.contains("Tanh"), "{e}");
     }
 
     #[test]

@@ -942,36 +942,7 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
     }
     let weights = gaitd_weights::load(&run.join("weights"))
         .map_err(|e| anyhow::anyhow!("{}/weights: {e}", run.display()))?;
-    let norm = weights.manifest.normalisation.clone();
-    let estimator = Estimator::new(&weights.estimator, &norm, Kernel::best())?;
-    let (mut episodes, mut train, mut val) = (Vec::new(), Vec::new(), Vec::new());
-    for (r, d) in old.data.iter().enumerate() {
-        let mut eps = dataset::load(&run.join("data").join(&d.source), r)?;
-        if eps.len() != d.episodes {
-            bail!(
-                "{}: {} episodes, the run's report says {}",
-                d.source,
-                eps.len(),
-                d.episodes
-            );
-        }
-        crate::frames::fill_episode_estimates(&estimator, &mut eps);
-        let (tr, va) = targets::split(eps.len(), p.holdout, targets::split_seed(p.seed, r));
-        train.extend(tr.into_iter().map(|i| episodes.len() + i));
-        val.extend(va.into_iter().map(|i| episodes.len() + i));
-        episodes.extend(eps);
-    }
-    let to_array = |v: &[f32]| -> Result<[f32; OBS_DIM]> {
-        v.try_into()
-            .map_err(|_| anyhow::anyhow!("the run's normalisation has {} slots, not {OBS_DIM}", v.len()))
-    };
-    let corpus = Corpus::with_stats(
-        episodes,
-        train,
-        val,
-        to_array(&norm.obs_mean)?,
-        to_array(&norm.obs_std)?,
-    );
+    let corpus = run_corpus(run, &old, &weights)?;
     let partial = out.with_extension("partial");
     if partial.exists() {
         std::fs::remove_dir_all(&partial).with_context(|| format!("{}", partial.display()))?;
@@ -1046,6 +1017,61 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
     )?;
     std::fs::rename(&partial, out).with_context(|| format!("{} → {}", partial.display(), out.display()))?;
     Ok(m)
+}
+
+/// A finished run's episodes with its split (the report's sources, seed and hold-out share),
+/// the velocity slots filled by the estimator of `weights` and normalised with its statistics.
+fn run_corpus(run: &Path, old: &Metrics, weights: &Dreamer) -> Result<Corpus> {
+    let norm = weights.manifest.normalisation.clone();
+    let estimator = Estimator::new(&weights.estimator, &norm, Kernel::best())?;
+    let (mut episodes, mut train, mut val) = (Vec::new(), Vec::new(), Vec::new());
+    for (r, d) in old.data.iter().enumerate() {
+        let mut eps = dataset::load(&run.join("data").join(&d.source), r)?;
+        if eps.len() != d.episodes {
+            bail!(
+                "{}: {} episodes, the run's report says {}",
+                d.source,
+                eps.len(),
+                d.episodes
+            );
+        }
+        crate::frames::fill_episode_estimates(&estimator, &mut eps);
+        let (tr, va) = targets::split(
+            eps.len(),
+            old.preset.holdout,
+            targets::split_seed(old.preset.seed, r),
+        );
+        train.extend(tr.into_iter().map(|i| episodes.len() + i));
+        val.extend(va.into_iter().map(|i| episodes.len() + i));
+        episodes.extend(eps);
+    }
+    let to_array = |v: &[f32]| -> Result<[f32; OBS_DIM]> {
+        v.try_into()
+            .map_err(|_| anyhow::anyhow!("the weights' normalisation has {} slots, not {OBS_DIM}", v.len()))
+    };
+    Ok(Corpus::with_stats(
+        episodes,
+        train,
+        val,
+        to_array(&norm.obs_mean)?,
+        to_array(&norm.obs_std)?,
+    ))
+}
+
+/// The held-out open-loop errors of the dynamics in `weights` (default: the run's own) over
+/// the held-out episodes of the finished run `run` (its split), rolled out as the planner
+/// does with the weights' estimator: one run's model scored on another run's data.
+pub fn score_dynamics(run: &Path, weights: Option<&Path>) -> Result<roles::HeldOutDynamics> {
+    let old: Metrics = serde_json::from_str(
+        &std::fs::read_to_string(run.join("report/metrics.json"))
+            .with_context(|| format!("{}: not a finished training run", run.display()))?,
+    )
+    .with_context(|| format!("{}/report/metrics.json", run.display()))?;
+    let dir = weights.map_or_else(|| run.join("weights"), Path::to_path_buf);
+    let w = gaitd_weights::load(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+    let corpus = run_corpus(run, &old, &w)?;
+    let estimator = Estimator::new(&w.estimator, &w.manifest.normalisation, Kernel::best())?;
+    roles::score_exported_dynamics(&corpus, &w.dynamics, old.preset.horizon, Some(&estimator))
 }
 
 /// `to` as a copy of the tree `from`, by hard links where the file system allows.

@@ -115,32 +115,13 @@ pub fn markdown(m: &Metrics) -> String {
         );
     }
     let d = &m.dynamics;
-    let table = |s: &mut String, groups: &[crate::roles::GroupError]| {
-        let _ = writeln!(
-            s,
-            "| slots | 1 step | zero change | {h} steps open loop | zero change | ratio |\n|---|---|---|---|---|---|",
-            h = d.horizon
-        );
-        for g in groups {
-            let _ = writeln!(
-                s,
-                "| {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} |",
-                g.group,
-                g.one_step,
-                g.one_step_zero_change,
-                g.multi_step,
-                g.multi_step_zero_change,
-                g.multi_step / g.multi_step_zero_change.max(1e-12)
-            );
-        }
-    };
     s.push_str("\n## Dynamics (held out; RMS error in units of each slot's std)\n\n");
-    table(&mut s, &d.groups);
+    dynamics_table(&mut s, d.horizon, &d.groups);
     if !d.groups_labelled.is_empty() {
         s.push_str(
             "\nThe held-out episodes with the expert's labels only (the expert's and the DAgger rounds', without the model data):\n\n",
         );
-        table(&mut s, &d.groups_labelled);
+        dynamics_table(&mut s, d.horizon, &d.groups_labelled);
     }
     if d.groups
         .iter()
@@ -248,4 +229,55 @@ fn losses(path: &Path, m: &Metrics) -> Result<(), Box<dyn std::error::Error>> {
     }
     root.present()?;
     Ok(())
+}
+
+/// Held-out dynamics errors per slot group against the zero-change predictor.
+fn dynamics_table(s: &mut String, horizon: usize, groups: &[crate::roles::GroupError]) {
+    let _ = writeln!(
+        s,
+        "| slots | 1 step | zero change | {horizon} steps open loop | zero change | ratio |\n|---|---|---|---|---|---|"
+    );
+    for g in groups {
+        let _ = writeln!(
+            s,
+            "| {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} |",
+            g.group,
+            g.one_step,
+            g.one_step_zero_change,
+            g.multi_step,
+            g.multi_step_zero_change,
+            g.multi_step / g.multi_step_zero_change.max(1e-12)
+        );
+    }
+}
+
+/// `gaitd-train score-dynamics`' report: one weights directory's dynamics on one run's
+/// held-out episodes, all of them and by kind.
+pub fn held_out_dynamics_markdown(h: &crate::roles::HeldOutDynamics, run: &Path, weights: &Path) -> String {
+    let mut s = format!(
+        "# Dynamics on held-out episodes\n\nDynamics of `{}` on the held-out episodes of run `{}` (its split), {} steps open loop from every held-out tick with the recorded actions and the grounded slots from the data, the velocity slot filled by the weights' estimator as the planner fills it. RMS error in units of each slot's std.\n",
+        weights.display(),
+        run.display(),
+        h.horizon
+    );
+    for (title, starts, groups) in [
+        ("All held-out episodes", h.starts[0] + h.starts[1], &h.all),
+        (
+            "With the expert's labels (the expert's and the DAgger rounds')",
+            h.starts[0],
+            &h.labelled,
+        ),
+        (
+            "Model data (the clone driving, without labels)",
+            h.starts[1],
+            &h.model_data,
+        ),
+    ] {
+        if starts == 0 {
+            continue;
+        }
+        let _ = writeln!(s, "\n## {title}: {starts} rollout starts\n");
+        dynamics_table(&mut s, h.horizon, groups);
+    }
+    s
 }

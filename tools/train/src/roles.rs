@@ -11,7 +11,7 @@
 use std::ops::Range;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use candle_core::Tensor;
 use gaitd_weights::obs::{slot, ACTION_DIM, HISTORY, OBS_DIM};
 use gaitd_weights::Network;
@@ -334,23 +334,6 @@ pub fn train_dynamics(
     let (t_dmean, t_dstd) = (row(&dmean)?, row(&dstd)?);
     let inv_mask = (1.0 - &t_mask)?;
     let n_phys = mask.iter().sum::<f32>() as f64;
-    // Frames o_{t..=t+h} and actions a_{t..t+h} of a batch, raw units.
-    let gather = |s: &[(usize, usize)], idx: &[usize]| -> candle_core::Result<(Vec<Tensor>, Vec<Tensor>)> {
-        let mut os = Vec::new();
-        let mut acts = Vec::new();
-        for k in 0..=h {
-            let mut o = Vec::with_capacity(idx.len() * OBS_DIM);
-            let mut a = Vec::with_capacity(idx.len() * ACTION_DIM);
-            for &i in idx {
-                let (e, t) = s[i];
-                o.extend_from_slice(&c.episodes[e].frames[t + k]);
-                a.extend_from_slice(&c.episodes[e].executed[t + k]);
-            }
-            os.push(tensor(o, idx.len(), OBS_DIM)?);
-            acts.push(tensor(a, idx.len(), ACTION_DIM)?);
-        }
-        Ok((os, acts))
-    };
     // One rollout step: the model's next frame with the known slots from the data.
     let step = |o: &Tensor, a: &Tensor, truth_next: &Tensor| -> candle_core::Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[o.broadcast_sub(&t_mean)?.broadcast_div(&t_std)?, a.clone()], 1)?;
@@ -360,7 +343,7 @@ pub fn train_dynamics(
         Ok((d, next))
     };
     let curve = fit("dynamics", &vars, tr.len(), va.len(), opts, ckpt, |idx, val| {
-        let (os, acts) = gather(if val { &va } else { &tr }, idx)?;
+        let (os, acts) = gather(c, if val { &va } else { &tr }, idx, h)?;
         let b = idx.len() as f64;
         let mut o = os[0].clone();
         let mut loss = Tensor::zeros((), candle_core::DType::F32, &candle_core::Device::Cpu)?;
@@ -383,17 +366,95 @@ pub fn train_dynamics(
         }
         Ok(loss)
     })?;
-    // Held-out errors per group, model against zero change.
+    let held_out = score_dynamics(c, h, estimator, |x| {
+        net.forward(x)?.broadcast_mul(&t_dstd)?.broadcast_add(&t_dmean)
+    })?;
+    let groups_labelled = if held_out.starts[1] > 0 {
+        held_out.labelled
+    } else {
+        Vec::new()
+    };
+    let groups = held_out.all;
+    let netw = net.export("dynamics", &dstd, &dmean)?;
+    Ok((
+        netw,
+        DynamicsMetrics {
+            horizon: h,
+            groups,
+            groups_labelled,
+            curve,
+        },
+    ))
+}
+
+/// A dynamics model's held-out open-loop errors per physical slot group, over all held-out
+/// episodes and by kind (with the expert's labels; model data, the clone's without them).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HeldOutDynamics {
+    pub horizon: usize,
+    pub all: Vec<GroupError>,
+    pub labelled: Vec<GroupError>,
+    pub model_data: Vec<GroupError>,
+    /// Rollout starts scored: labelled episodes, model data.
+    pub starts: [usize; 2],
+}
+
+/// Frames o_{t..=t+h} and actions a_{t..t+h} of the samples `idx` of `s`, raw units.
+fn gather(
+    c: &Corpus,
+    s: &[(usize, usize)],
+    idx: &[usize],
+    h: usize,
+) -> candle_core::Result<(Vec<Tensor>, Vec<Tensor>)> {
+    let mut os = Vec::new();
+    let mut acts = Vec::new();
+    for k in 0..=h {
+        let mut o = Vec::with_capacity(idx.len() * OBS_DIM);
+        let mut a = Vec::with_capacity(idx.len() * ACTION_DIM);
+        for &i in idx {
+            let (e, t) = s[i];
+            o.extend_from_slice(&c.episodes[e].frames[t + k]);
+            a.extend_from_slice(&c.episodes[e].executed[t + k]);
+        }
+        os.push(tensor(o, idx.len(), OBS_DIM)?);
+        acts.push(tensor(a, idx.len(), ACTION_DIM)?);
+    }
+    Ok((os, acts))
+}
+
+/// Open-loop rollouts of `horizon` steps from every held-out tick of `c` with the recorded
+/// actions, the grounded slots from the data (as the planner grounds them), scored against
+/// the data and the zero-change predictor. `delta` maps a batch of normalised inputs
+/// (n(o), a) to the raw Δo of every slot (grounded ones are masked). With `estimator`, each
+/// rolled-out frame's velocity slot is the estimator's, as the planner fills it
+/// (`rollout_velocity = "estimator"`), and [`DYNAMICS_OWN_VELOCITY`] is the dynamics' own
+/// prediction of the slot along the same rollouts.
+pub fn score_dynamics(
+    c: &Corpus,
+    horizon: usize,
+    estimator: Option<&gaitd_planner::Estimator>,
+    delta: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
+) -> Result<HeldOutDynamics> {
+    let h = horizon.max(1);
+    let va = c.samples(&c.val, |_| h);
+    let mask = physical_mask();
+    let row = |v: &[f32]| tensor(v.to_vec(), 1, OBS_DIM);
+    let (t_mean, t_std, t_mask) = (row(&c.mean)?, row(&c.std)?, row(&mask)?);
+    let inv_mask = (1.0 - &t_mask)?;
+    let step = |o: &Tensor, a: &Tensor, truth_next: &Tensor| -> candle_core::Result<Tensor> {
+        let x = Tensor::cat(&[o.broadcast_sub(&t_mean)?.broadcast_div(&t_std)?, a.clone()], 1)?;
+        (o + delta(&x)?)?.broadcast_mul(&t_mask)? + truth_next.broadcast_mul(&inv_mask)?
+    };
     let mut groups: Vec<(&str, Range<usize>)> = PHYSICAL.to_vec();
     if estimator.is_some() {
         groups.push((DYNAMICS_OWN_VELOCITY, slot::BASE_LIN_VEL));
     }
-    // Per source kind (labelled, model data): the report shows both together and the first.
+    // Per kind of source: labelled, model data.
     let mut sums = [vec![[0f64; 4]; groups.len()], vec![[0f64; 4]; groups.len()]];
     let mut count = [0usize; 2];
     let all: Vec<usize> = (0..va.len()).collect();
     for chunk in all.chunks(4096) {
-        let (os, acts) = gather(&va, chunk)?;
+        let (os, acts) = gather(c, &va, chunk, h)?;
         let mut o = os[0].clone();
         let first: Vec<f32> = os[0].flatten_all()?.to_vec1()?;
         // One estimator history per row: the data's frames up to the rollout's start.
@@ -412,7 +473,7 @@ pub fn train_dynamics(
             None => Vec::new(),
         };
         for k in 0..h {
-            let (_, mut next) = step(&o, &acts[k], &os[k + 1])?;
+            let mut next = step(&o, &acts[k], &os[k + 1])?;
             let own: Vec<f32> = next.flatten_all()?.to_vec1()?;
             if let Some(est) = estimator {
                 let mut p = own.clone();
@@ -475,22 +536,32 @@ pub fn train_dynamics(
         .zip(&sums[1])
         .map(|(a, b)| std::array::from_fn(|i| a[i] + b[i]))
         .collect();
-    let groups_labelled = if count[1] > 0 {
-        errors(&sums[0], count[0])
-    } else {
-        Vec::new()
-    };
-    let groups = errors(&both, count[0] + count[1]);
-    let netw = net.export("dynamics", &dstd, &dmean)?;
-    Ok((
-        netw,
-        DynamicsMetrics {
-            horizon: h,
-            groups,
-            groups_labelled,
-            curve,
-        },
-    ))
+    Ok(HeldOutDynamics {
+        horizon: h,
+        all: errors(&both, count[0] + count[1]),
+        labelled: errors(&sums[0], count[0]),
+        model_data: errors(&sums[1], count[1]),
+        starts: count,
+    })
+}
+
+/// [`score_dynamics`] of an exported dynamics network (raw units, as a weights directory
+/// stores it).
+pub fn score_exported_dynamics(
+    c: &Corpus,
+    net: &Network,
+    horizon: usize,
+    estimator: Option<&gaitd_planner::Estimator>,
+) -> Result<HeldOutDynamics> {
+    anyhow::ensure!(
+        net.inputs() == IN && net.outputs() == OBS_DIM,
+        "the dynamics network {} maps {} inputs to {} outputs (this layout: {IN} to {OBS_DIM})",
+        net.name,
+        net.inputs(),
+        net.outputs()
+    );
+    let (_vars, mlp) = crate::mlp::from_network(net)?;
+    score_dynamics(c, horizon, estimator, |x| mlp.forward(x))
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -627,40 +698,19 @@ impl EstimatorNet {
             net.layers.len(),
             net.outputs()
         );
-        let hidden: Vec<usize> = net.layers[..net.layers.len() - 1]
-            .iter()
-            .map(|l| l.outputs)
-            .collect();
-        let est = EstimatorNet::new(&hidden)?;
-        let data = est
-            .net
-            .0
-            .data()
-            .lock()
-            .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
-        let last = net.layers.len() - 1;
-        for (i, l) in net.layers.iter().enumerate() {
-            let (mut w, mut b) = (l.weight.clone(), l.bias.clone());
-            if i == last {
-                let (mean, std) = stats;
-                for k in 0..l.outputs {
-                    w[k * l.inputs..(k + 1) * l.inputs]
-                        .iter_mut()
-                        .for_each(|v| *v /= std[k]);
-                    b[k] = (b[k] - mean[k]) / std[k];
-                }
+        let mut unfolded = net.clone();
+        let (mean, std) = stats;
+        if let Some(l) = unfolded.layers.last_mut() {
+            for k in 0..l.outputs {
+                l.weight[k * l.inputs..(k + 1) * l.inputs]
+                    .iter_mut()
+                    .for_each(|v| *v /= std[k]);
+                l.bias[k] = (l.bias[k] - mean[k]) / std[k];
             }
-            let var = |n: &str| {
-                data.get(&format!("{i}.{n}"))
-                    .with_context(|| format!("estimator layer {i} {n}"))
-            };
-            var("weight")?.set(&tensor(w, l.outputs, l.inputs)?)?;
-            var("bias")?.set(&Tensor::from_vec(b, l.outputs, &candle_core::Device::Cpu)?)?;
         }
-        drop(data);
         Ok(EstimatorNet {
+            net: crate::mlp::from_network(&unfolded)?,
             stats: Some(stats),
-            ..est
         })
     }
 
