@@ -194,10 +194,14 @@ impl Preset {
             // Measured (results/experiments/dynamics-inputs/): 1 000 such episodes (2.4 M ticks,
             // 9 min) beside 148 k labelled took the dynamics' 6-step body-rate error from 0.60
             // to 0.51 of zero change; beside the hour's 650 k labelled, 822 k changed the
-            // labelled held-out errors by under 0.01 (results/make-train/). MPPI's σ.
+            // labelled held-out errors by under 0.01 (results/make-train/) and the errors on
+            // their own held-out episodes by 5-9 % (results/experiments/planner-models/).
+            // MPPI's σ.
             model_data_episodes: 480,
             model_data_noise: 0.2,
             model_data_s: 300.0,
+            // 40 take every 6-step error down 10-17 % more (results/experiments/planner-models/)
+            // but 15 min more than the hour leaves on the slower machine.
             model_epochs: 16,
             batch: 512,
             samples_per_epoch: 150_000,
