@@ -199,6 +199,94 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     let dm = gaitd_weights::load(&more.join("weights")).unwrap();
     assert_eq!(dm.manifest.normalisation, run_weights.manifest.normalisation);
     assert_ne!(dm.estimator, run_weights.estimator);
+    // Better planner's models for a policy that is kept: `--policy-of` keeps that policy,
+    // estimator and normalisation (here the one-more-round weights'), fits only the models on
+    // this run's data, and says so in the report and the manifest.
+    let kept = dir.path("kept");
+    let kept_s = kept.display().to_string();
+    let more_w = more.join("weights").display().to_string();
+    let k = Proc::spawn(
+        "gaitd-train",
+        &[
+            "refit",
+            "--run",
+            &out_s,
+            "--out",
+            &kept_s,
+            "--preset",
+            "smoke",
+            "--policy-of",
+            &more_w,
+        ],
+    )
+    .wait(Duration::from_secs(300));
+    k.assert_success();
+    let dk = gaitd_weights::load(&kept.join("weights")).unwrap();
+    assert_eq!(dk.policy, dm.policy);
+    assert_eq!(dk.estimator, dm.estimator);
+    assert_eq!(dk.manifest.normalisation, dm.manifest.normalisation);
+    assert_ne!(dk.dynamics, dm.dynamics);
+    let notes = dk
+        .manifest
+        .training
+        .as_ref()
+        .and_then(|t| t.notes.clone())
+        .unwrap_or_default();
+    assert!(notes.contains("kept from"), "{notes}");
+    let km: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(kept.join("report/metrics.json")).unwrap()).unwrap();
+    assert_eq!(
+        km["rounds"].as_array().unwrap().len(),
+        0,
+        "the run's rounds trained another policy"
+    );
+    assert_eq!(km["preset"]["final_policy_epochs"], 0);
+    // The run's data, and model data the kept policy drove.
+    let kd = km["data"].as_array().unwrap();
+    assert_eq!(&kd[..old_data.len()], &old_data[..]);
+    assert_eq!(kd.len(), old_data.len() + 1);
+    assert_eq!(
+        kd[old_data.len()]["source"],
+        format!("model-{}", old_data.len()).as_str()
+    );
+    let report = std::fs::read_to_string(kept.join("report/metrics.md")).unwrap();
+    // Written again from its metrics.json, the report is the same.
+    std::fs::remove_file(kept.join("report/metrics.md")).unwrap();
+    Proc::spawn("gaitd-train", &["report", "--run", &kept_s])
+        .wait(Duration::from_secs(60))
+        .assert_success();
+    assert_eq!(
+        std::fs::read_to_string(kept.join("report/metrics.md")).unwrap(),
+        report
+    );
+    let no_run = dir.path("no-run").display().to_string();
+    let bad = Proc::spawn("gaitd-train", &["report", "--run", &no_run]).wait(Duration::from_secs(60));
+    assert_eq!(bad.status.and_then(|s| s.code()), Some(1), "{}", bad.stderr);
+    assert!(
+        bad.stderr.contains("not a finished training run"),
+        "{}",
+        bad.stderr
+    );
+    assert!(
+        report.contains("`gaitd-train refit --policy-of`) of run `run`"),
+        "{report}"
+    );
+    let absent = dir.path("no-weights").display().to_string();
+    for (extra, why) in [
+        (
+            vec!["--policy-of", &more_w, "--rounds", "1"],
+            "--policy-of keeps that policy",
+        ),
+        (vec!["--policy-of", &absent], "no-weights"),
+    ] {
+        let out2 = dir.path("kept-bad").display().to_string();
+        let mut a = vec!["refit", "--run", &out_s, "--out", &out2, "--preset", "smoke"];
+        a.extend(extra.iter().copied());
+        let bad = Proc::spawn("gaitd-train", &a).wait(Duration::from_secs(60));
+        assert_eq!(bad.status.and_then(|s| s.code()), Some(1), "{}", bad.stderr);
+        assert!(bad.stderr.contains(why), "{why}: {}", bad.stderr);
+        assert!(!dir.path("kept-bad").exists() && !dir.path("kept-bad.partial").exists());
+    }
     let (wrong, nothing, none) = (
         dir.path("wrong").display().to_string(),
         dir.path("nothing").display().to_string(),

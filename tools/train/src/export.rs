@@ -36,6 +36,13 @@ pub fn manifest(p: &Preset, c: &Corpus, m: &Metrics) -> gaitd_weights::Manifest 
             metrics.insert(k.to_string(), v);
         }
     };
+    let kept = m.policy_of.as_ref().and_then(|k| k.training.as_ref());
+    // A kept policy's figures are its own training's.
+    for (k, v) in kept.into_iter().flat_map(|t| &t.metrics) {
+        if k.starts_with("policy_") {
+            put(k, *v);
+        }
+    }
     if let Some(r) = m.rounds.last() {
         put("policy_relative_action_error", r.policy.relative_action_error);
         if let Some(s) = &r.success {
@@ -72,12 +79,24 @@ pub fn manifest(p: &Preset, c: &Corpus, m: &Metrics) -> gaitd_weights::Manifest 
         episodes: Some(m.data.iter().map(|d| d.episodes as u64).sum()),
         ticks: Some(m.data.iter().map(|d| d.ticks as u64).sum()),
         // Counted, not the preset's: a refit may have added rounds.
-        dagger_rounds: Some(m.rounds.iter().filter(|r| r.round > 0 && !r.final_fit).count() as u32),
+        dagger_rounds: match &m.policy_of {
+            Some(_) => kept.and_then(|t| t.dagger_rounds),
+            None => Some(m.rounds.iter().filter(|r| r.round > 0 && !r.final_fit).count() as u32),
+        },
         notes: Some(format!(
-            "expert: gait-conditioned convex MPC; value: Monte-Carlo returns per term, falls terminal{}",
+            "expert: gait-conditioned convex MPC; value: Monte-Carlo returns per term, falls terminal{}{}",
             m.refit_of
                 .as_ref()
                 .map(|r| format!("; refit of run {r} (gaitd-train refit)"))
+                .unwrap_or_default(),
+            m.policy_of
+                .as_ref()
+                .map(|k| format!(
+                    "; policy, estimator and normalisation kept from {} ({}; {} DAgger rounds), the planner's models fitted on the run's data, whose episodes and ticks these are",
+                    k.weights,
+                    kept.and_then(|t| t.tool.as_deref()).unwrap_or("no training summary"),
+                    kept.and_then(|t| t.dagger_rounds).map_or("?".into(), |n| n.to_string()),
+                ))
                 .unwrap_or_default()
         )),
         metrics,

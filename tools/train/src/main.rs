@@ -64,6 +64,11 @@ enum Cmd {
         /// The run's expert (its data manifest's configuration) labels them.
         #[arg(long, default_value_t = 0)]
         rounds: usize,
+        /// Keep the policy, estimator and normalisation of these weights and fit only the
+        /// planner's models, on the run's data as that estimator frames it and the preset's
+        /// model data collected with that policy (no --rounds; no final policy fit).
+        #[arg(long)]
+        policy_of: Option<PathBuf>,
     },
     /// The cloned policy in closed loop through the real processes (`gaitd --mode policy`
     /// beside `gaitd-sim --lockstep`): the named gaits at each speed and random gait vectors.
@@ -97,6 +102,13 @@ enum Cmd {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// A finished run's report (metrics.md, losses.png) written again from its metrics.json,
+    /// as this build renders it.
+    Report {
+        /// The run's directory (report/metrics.json).
+        #[arg(long)]
+        run: PathBuf,
+    },
     /// A finished run's held-out episodes, per data source (expert, each DAgger round), replayed
     /// through the planner crate's policy path: action error / variance and the estimator's
     /// forward-velocity bias by commanded speed. Writes report/held_out_by_source.{md,json}.
@@ -119,6 +131,15 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+fn report(run: &Path) -> anyhow::Result<()> {
+    let json = run.join("report/metrics.json");
+    let text = std::fs::read_to_string(&json)
+        .map_err(|e| anyhow::anyhow!("{}: {e} (not a finished training run)", json.display()))?;
+    let m: pipeline::Metrics =
+        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", json.display()))?;
+    gaitd_train::report::write(&run.join("report"), &m)
 }
 
 fn evaluate(run: &Path, weights: Option<PathBuf>) -> anyhow::Result<()> {
@@ -232,6 +253,7 @@ fn main() -> ExitCode {
             out,
             preset,
             rounds,
+            policy_of,
         } => {
             let p = match Preset::load(&preset) {
                 Ok(p) => p,
@@ -240,8 +262,18 @@ fn main() -> ExitCode {
                     return ExitCode::from(2);
                 }
             };
-            finished(&out, pipeline::refit(&run, &out, &p, rounds))
+            finished(
+                &out,
+                pipeline::refit(&run, &out, &p, rounds, policy_of.as_deref()),
+            )
         }
+        Cmd::Report { run } => match report(&run) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("gaitd-train: {e:#}");
+                ExitCode::from(1)
+            }
+        },
         Cmd::Evaluate { run, weights } => match evaluate(&run, weights) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {

@@ -319,6 +319,19 @@ pub struct Metrics {
     /// Set by a run with a deadline (`run --deadline`, as `make train` runs it).
     #[serde(default)]
     pub deadline: Option<DeadlineStop>,
+    /// Set by `refit --policy-of`: the weights whose policy, estimator and normalisation were
+    /// kept, and their own training summary.
+    #[serde(default)]
+    pub policy_of: Option<PolicyOf>,
+}
+
+/// The weights a refit kept the policy of (`refit --policy-of DIR`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PolicyOf {
+    /// DIR as given.
+    pub weights: String,
+    /// Their manifest's training summary, carried into the new one.
+    pub training: Option<gaitd_weights::TrainingSpec>,
 }
 
 /// What a deadline did to a run: the DAgger rounds it ran of the preset's.
@@ -558,6 +571,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig, deadline: Option<Syste
         seconds: 0.0,
         refit_of: None,
         rounds_added: 0,
+        policy_of: None,
         deadline: deadline.map(|at| DeadlineStop {
             at: at.duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs()),
             rounds_run,
@@ -772,6 +786,7 @@ struct SoFar {
     refit_of: Option<String>,
     rounds_added: usize,
     deadline: Option<DeadlineStop>,
+    policy_of: Option<PolicyOf>,
 }
 
 /// The stages after the DAgger rounds, shared by `run` and `refit`: the policy's final fit on
@@ -904,6 +919,7 @@ fn finish(
         refit_of: so_far.refit_of,
         rounds_added: so_far.rounds_added,
         deadline: so_far.deadline,
+        policy_of: so_far.policy_of,
     };
     let weights = out.join("weights");
     crate::export::write(
@@ -928,7 +944,32 @@ fn finish(
 /// left them, so the models fit on what the run's own last stages saw. With `more_rounds`,
 /// that many DAgger rounds come first, numbered on from the run's, the estimator and policy
 /// training on from the run's checkpoints and the run's expert labelling.
-pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<Metrics> {
+///
+/// With `policy_of`, the policy, estimator and normalisation are those of the weights in that
+/// directory instead of the run's, and only the planner's models are fitted (on the run's
+/// data framed by that estimator, and on the preset's model data collected with that policy;
+/// the preset's final policy fit is not run): better models for a policy that is kept.
+pub fn refit(
+    run: &Path,
+    out: &Path,
+    p: &Preset,
+    more_rounds: usize,
+    policy_of: Option<&Path>,
+) -> Result<Metrics> {
+    if policy_of.is_some() && more_rounds > 0 {
+        bail!("--policy-of keeps that policy: it takes no --rounds ({more_rounds} given)");
+    }
+    // Nor a final fit of it.
+    let kept_p;
+    let p = if policy_of.is_some() {
+        kept_p = Preset {
+            final_policy_epochs: 0,
+            ..p.clone()
+        };
+        &kept_p
+    } else {
+        p
+    };
     let (t0, mut clock) = Clock::start(out, "refit")?;
     let old: Metrics = serde_json::from_str(
         &std::fs::read_to_string(run.join("report/metrics.json"))
@@ -944,8 +985,12 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
             q.seed, q.holdout, q.hidden, q.horizon, q.gamma, p.name, p.seed, p.holdout, p.hidden, p.horizon, p.gamma
         );
     }
-    let weights = gaitd_weights::load(&run.join("weights"))
-        .map_err(|e| anyhow::anyhow!("{}/weights: {e}", run.display()))?;
+    let dir = policy_of.map_or_else(|| run.join("weights"), Path::to_path_buf);
+    let weights = gaitd_weights::load(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+    let kept = policy_of.map(|d| PolicyOf {
+        weights: d.display().to_string(),
+        training: weights.manifest.training.clone(),
+    });
     let corpus = run_corpus(run, &old, &weights)?;
     let partial = out.with_extension("partial");
     if partial.exists() {
@@ -979,20 +1024,33 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
         estimator_state,
         estimator_net: weights.estimator,
         data: old.data,
-        rounds: old.rounds,
+        // The run's rounds trained another policy.
+        rounds: if kept.is_some() { Vec::new() } else { old.rounds },
     };
     // The new rounds' labels come from the run's own expert.
     let expert = gaitd_expert::collect::read_manifest(&run.join("data/expert"))
         .map_err(anyhow::Error::msg)?
         .expert;
-    // The run's model data is reused; a run without gets the preset's.
-    let has_model_data = l.data.iter().any(|d| d.source.starts_with("model-"));
+    // The run's model data is reused; a run without gets the preset's, and a kept policy its
+    // own beside the run's (where the planner around that policy goes).
+    let new_model_data = kept.is_some() || !l.data.iter().any(|d| d.source.starts_with("model-"));
     let first = l.data.len();
     for r in first..first + more_rounds {
         dagger_round(&partial, p, &expert, r, &mut l, &check, &mut clock)?;
     }
     let so_far = SoFar {
-        estimator: old.estimator,
+        // The kept estimator's own fit is in its manifest; its error on this run's held-out
+        // episodes is the report's.
+        estimator: if kept.is_some() {
+            TermMetrics {
+                r2: Vec::new(),
+                rmse: Vec::new(),
+                curve: Default::default(),
+            }
+        } else {
+            old.estimator
+        },
+        policy_of: kept,
         stages: old.stages,
         seconds: old.total_s,
         // A refit of a refit names the whole chain.
@@ -1004,8 +1062,11 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
             }
         }),
         rounds_added: old.rounds_added + more_rounds,
-        // The run's rounds, as its deadline left them.
-        deadline: old.deadline,
+        // The run's rounds, as its deadline left them; this refit's fits have none.
+        deadline: old.deadline.map(|d| DeadlineStop {
+            fits_cut: Vec::new(),
+            ..d
+        }),
     };
     let m = finish(
         &partial,
@@ -1017,7 +1078,7 @@ pub fn refit(run: &Path, out: &Path, p: &Preset, more_rounds: usize) -> Result<M
         clock,
         t0,
         None,
-        !has_model_data,
+        new_model_data,
     )?;
     std::fs::rename(&partial, out).with_context(|| format!("{} → {}", partial.display(), out.display()))?;
     Ok(m)

@@ -40,7 +40,13 @@ pub fn markdown(m: &Metrics) -> String {
         p.hidden,
         m.total_s / 60.0
     );
-    if let Some(run) = &m.refit_of {
+    if let (Some(run), Some(k)) = (&m.refit_of, &m.policy_of) {
+        let _ = writeln!(
+            s,
+            "Refit (`gaitd-train refit --policy-of`) of run `{run}` with the policy, estimator and normalisation of `{}` kept: only the dynamics, reward and value were fitted, on the run's data as that estimator frames it and on model data that policy drove (the `model-` sources after the run's). The run's rounds trained another policy and are left out; the estimator row below is the kept one on this run's held-out episodes. The stages below are the run's, then the refit's.\n",
+            k.weights
+        );
+    } else if let Some(run) = &m.refit_of {
         let _ = writeln!(
             s,
             "Refit (`gaitd-train refit`) of run `{run}`: its data, DAgger rounds and estimator{added}; the final policy fit and the dynamics, reward and value are this preset's. The stages below are the run's, then the refit's.\n",
