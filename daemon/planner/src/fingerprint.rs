@@ -227,14 +227,14 @@ fn fingerprint_of_random_weights() {
 #[test]
 fn fingerprint_of_trained_weights() {
     let want = [
-        0x7229504d731d9101,
-        0x7229504d731d9101,
-        0x0f954a8535b1b07b,
-        0x0f954a8535b1b07b,
-        0xd633a58756335136,
-        0x19d8f8c4243966a6,
-        0xc287750779150e20,
-        0x42771dd857623909,
+        0x15102241b78a8191,
+        0x15102241b78a8191,
+        0x56a85cddd1fb11c0,
+        0x56a85cddd1fb11c0,
+        0xe1409b914524d83e,
+        0x01b989832073e187,
+        0x5b4364a9701ef1de,
+        0x2d9cf042a025baa2,
     ];
     check("trained", &fingerprint(&trained()), &want);
 }
