@@ -205,6 +205,19 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     let kept = dir.path("kept");
     let kept_s = kept.display().to_string();
     let more_w = more.join("weights").display().to_string();
+    // It never trains the kept policy, so it reads none of the run's policy checkpoints.
+    let ckpts = out.join("checkpoints");
+    let aside = out.join("checkpoints-aside");
+    std::fs::create_dir_all(&aside).unwrap();
+    let policy_ckpts: Vec<_> = std::fs::read_dir(&ckpts)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .filter(|n| n.to_string_lossy().starts_with("policy-"))
+        .collect();
+    assert!(!policy_ckpts.is_empty());
+    for n in &policy_ckpts {
+        std::fs::rename(ckpts.join(n), aside.join(n)).unwrap();
+    }
     let k = Proc::spawn(
         "gaitd-train",
         &[
@@ -220,6 +233,9 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
         ],
     )
     .wait(Duration::from_secs(300));
+    for n in &policy_ckpts {
+        std::fs::rename(aside.join(n), ckpts.join(n)).unwrap();
+    }
     k.assert_success();
     let dk = gaitd_weights::load(&kept.join("weights")).unwrap();
     assert_eq!(dk.policy, dm.policy);

@@ -44,9 +44,13 @@ const fn rung(samples: usize, iterations: usize, policy_samples: usize, elites: 
     }
 }
 
-/// The budgets calibration chooses from, smallest first. Rung 4 is [D]'s fixed realtime
-/// budget; the top rung is the paper's sampling budget (at the profile's horizon).
-pub const LADDER: [Budget; 16] = [
+/// The budgets calibration chooses from, smallest first. Rung 6 is [D]'s fixed realtime
+/// budget; the top rung is the paper's sampling budget (at the profile's horizon). The two
+/// below N 1 M 8 Mπ 4 are for hosts where a tick's fixed parts (the estimator, the history)
+/// leave that rung no room: on an AMD EPYC family 23 it took 1.9 ms of the 1.82 ms limit.
+pub const LADDER: [Budget; 18] = [
+    rung(4, 1, 2, 2),
+    rung(6, 1, 3, 3),
     rung(8, 1, 4, 4),
     rung(16, 1, 4, 4),
     rung(16, 2, 6, 6),
@@ -653,7 +657,7 @@ mod tests {
             assert!(c.config().sample_steps() > last, "{b}");
             last = c.config().sample_steps();
         }
-        assert_eq!(LADDER[4], PlannerConfig::realtime().budget());
+        assert_eq!(LADDER[6], PlannerConfig::realtime().budget());
     }
 
     #[test]

@@ -64,7 +64,8 @@ struct Cli {
     #[arg(long, default_value_t = 3.0)]
     gait_freq: f32,
     /// Simulator and daemon in lockstep instead of real time (one tick per command, as fast
-    /// as the plans allow: the paper profile's 40–60 ms plans).
+    /// as the plans allow: the paper profile's plans, 40-60 ms on an Intel AVX-512 machine and
+    /// more than 0.2 s on an AMD EPYC family 23).
     #[arg(long)]
     lockstep: bool,
 }
@@ -281,6 +282,9 @@ fn spawn_sim(cli: &Cli, bin_dir: &Path, prefix: &str, generated: &Path, walking:
     )))
 }
 
+/// How long a lockstep run may go without a new simulator state before it is given up, s.
+const LOCKSTEP_SILENCE_S: u64 = 30;
+
 /// Records the valid truth and telemetry until the simulator exits (its status), or fails
 /// if it runs well past its duration.
 fn watch(
@@ -291,16 +295,22 @@ fn watch(
 ) -> Result<(Vec<TruthRow>, Vec<Telemetry>, ExitStatus)> {
     let mut truth: Vec<TruthRow> = Vec::with_capacity(16384);
     let mut telemetry: Vec<Telemetry> = Vec::with_capacity(8192);
-    // Lockstep runs as fast as the plans allow: up to 0.2 s of wall time per tick.
-    let wall = if cli.lockstep {
-        cli.duration * 330.0 * 0.2
-    } else {
-        cli.duration
-    };
-    let give_up = Instant::now() + Duration::from_secs_f64(wall + 30.0);
+    // Real time ends on the clock. Lockstep runs as fast as the plans allow, which is a
+    // property of the machine (the paper plan took 40-60 ms on one and over 0.2 s on an AMD
+    // EPYC family 23), so it gives up only once the simulated time stops advancing.
+    let grace = Duration::from_secs(LOCKSTEP_SILENCE_S);
+    let mut give_up = Instant::now()
+        + if cli.lockstep {
+            grace
+        } else {
+            Duration::from_secs_f64(cli.duration + 30.0)
+        };
     let sim_status = loop {
         while let Some(t) = truth_sub.try_recv()? {
             if t.validate().is_ok() {
+                if cli.lockstep {
+                    give_up = Instant::now() + grace;
+                }
                 let [w, x, y, z] = t.base_quat;
                 let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
                 let v = t.base_lin_vel_world;
@@ -317,6 +327,9 @@ fn watch(
             break s;
         }
         if Instant::now() > give_up {
+            if cli.lockstep {
+                bail!("the simulated time stopped advancing for {LOCKSTEP_SILENCE_S} s");
+            }
             bail!("the simulator did not finish in time");
         }
         std::thread::sleep(Duration::from_millis(2));

@@ -6,7 +6,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use gaitd_planner::{Model, PlannerConfig};
 use gaitd_weights::obs::{slot, ACTION_DIM};
 use gaitd_weights::Dreamer;
@@ -95,15 +95,8 @@ fn replay(model: &Model, e: &Episode) -> Sums {
 /// seed and hold-out share from `report/metrics.json`) through the weights in `weights`. The
 /// run is checked before the weights are read, so a wrong directory says so.
 pub fn by_source(run: &Path, weights: &Path) -> Result<Vec<SourceError>> {
-    let metrics: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(run.join("report/metrics.json"))
-            .with_context(|| format!("{}: not a finished training run", run.display()))?,
-    )
-    .context("report/metrics.json")?;
-    let preset = &metrics["preset"];
-    let (Some(seed), Some(holdout)) = (preset["seed"].as_u64(), preset["holdout"].as_f64()) else {
-        bail!("report/metrics.json has no preset seed and holdout");
-    };
+    let metrics = crate::pipeline::load_metrics(run)?;
+    let (seed, holdout) = (metrics.preset.seed, metrics.preset.holdout);
     let weights: Dreamer =
         gaitd_weights::load(weights).map_err(|e| anyhow::anyhow!("weights {}: {e}", weights.display()))?;
     let model = Model::new(&weights, PlannerConfig::realtime())?;
@@ -111,10 +104,7 @@ pub fn by_source(run: &Path, weights: &Path) -> Result<Vec<SourceError>> {
     let mut all = Sums::default();
     // The run's sources in its order (the index seeds each one's split), as its report lists
     // them; a source without labels (model data) has no action to score.
-    let sources: Vec<&str> = metrics["data"]
-        .as_array()
-        .map(|d| d.iter().filter_map(|x| x["source"].as_str()).collect())
-        .unwrap_or_default();
+    let sources: Vec<&str> = metrics.data.iter().map(|d| d.source.as_str()).collect();
     if sources.first() != Some(&"expert") {
         bail!("report/metrics.json lists no expert data first");
     }

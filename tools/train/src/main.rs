@@ -134,11 +134,7 @@ enum Cmd {
 }
 
 fn report(run: &Path) -> anyhow::Result<()> {
-    let json = run.join("report/metrics.json");
-    let text = std::fs::read_to_string(&json)
-        .map_err(|e| anyhow::anyhow!("{}: {e} (not a finished training run)", json.display()))?;
-    let m: pipeline::Metrics =
-        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", json.display()))?;
+    let m = pipeline::load_metrics(run)?;
     gaitd_train::report::write(&run.join("report"), &m)
 }
 

@@ -971,11 +971,7 @@ pub fn refit(
         p
     };
     let (t0, mut clock) = Clock::start(out, "refit")?;
-    let old: Metrics = serde_json::from_str(
-        &std::fs::read_to_string(run.join("report/metrics.json"))
-            .with_context(|| format!("{}: not a finished training run", run.display()))?,
-    )
-    .with_context(|| format!("{}/report/metrics.json", run.display()))?;
+    let old = load_metrics(run)?;
     let q = &old.preset;
     if (q.seed, q.holdout, &q.hidden, q.horizon, q.gamma)
         != (p.seed, p.holdout, &p.hidden, p.horizon, p.gamma)
@@ -1000,10 +996,13 @@ pub fn refit(
     link_tree(&run.join("data"), &partial.join("data"))?;
     let last = old.rounds.len().saturating_sub(1);
     let mut policy_net = roles::PolicyNet::new(&p.hidden)?;
-    let ckpt = run.join(format!("checkpoints/policy-{last}.safetensors"));
-    policy_net
-        .load(&ckpt)
-        .with_context(|| format!("{}", ckpt.display()))?;
+    // A kept policy is never trained here, so the run's checkpoint is not needed.
+    if kept.is_none() {
+        let ckpt = run.join(format!("checkpoints/policy-{last}.safetensors"));
+        policy_net
+            .load(&ckpt)
+            .with_context(|| format!("{}", ckpt.display()))?;
+    }
     // The check (the expert's episodes first) runs after each new round and a final fit.
     let check = if p.final_policy_epochs > 0 || more_rounds > 0 {
         Check::new(p)?
@@ -1123,15 +1122,20 @@ fn run_corpus(run: &Path, old: &Metrics, weights: &Dreamer) -> Result<Corpus> {
     ))
 }
 
+/// A finished run's `report/metrics.json`: a missing file says the directory is not a
+/// finished run; a malformed one names the file and the field.
+pub fn load_metrics(run: &Path) -> Result<Metrics> {
+    let path = run.join("report/metrics.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: not a finished training run", run.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}", path.display()))
+}
+
 /// The held-out open-loop errors of the dynamics in `weights` (default: the run's own) over
 /// the held-out episodes of the finished run `run` (its split), rolled out as the planner
 /// does with the weights' estimator: one run's model scored on another run's data.
 pub fn score_dynamics(run: &Path, weights: Option<&Path>) -> Result<roles::HeldOutDynamics> {
-    let old: Metrics = serde_json::from_str(
-        &std::fs::read_to_string(run.join("report/metrics.json"))
-            .with_context(|| format!("{}: not a finished training run", run.display()))?,
-    )
-    .with_context(|| format!("{}/report/metrics.json", run.display()))?;
+    let old = load_metrics(run)?;
     let dir = weights.map_or_else(|| run.join("weights"), Path::to_path_buf);
     let w = gaitd_weights::load(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
     let corpus = run_corpus(run, &old, &w)?;
