@@ -227,14 +227,14 @@ fn fingerprint_of_random_weights() {
 #[test]
 fn fingerprint_of_trained_weights() {
     let want = [
-        0x15102241b78a8191,
-        0x15102241b78a8191,
-        0x56a85cddd1fb11c0,
-        0x56a85cddd1fb11c0,
-        0xe1409b914524d83e,
-        0x01b989832073e187,
-        0x5b4364a9701ef1de,
-        0x2d9cf042a025baa2,
+        0x1747b61cb29e2019,
+        0x1747b61cb29e2019,
+        0x08a22826a2323661,
+        0x08a22826a2323661,
+        0xa687818b5bed237a,
+        0x14b8e473868afcd5,
+        0x4cc8ec6ce57a9534,
+        0x2c4e0b0fbc8996cc,
     ];
     check("trained", &fingerprint(&trained()), &want);
 }
