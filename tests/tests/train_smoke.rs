@@ -190,12 +190,50 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     let (old_data, new_data) = (metrics["data"].as_array().unwrap(), m["data"].as_array().unwrap());
     assert_eq!(new_data.len(), old_data.len() + 1);
     assert_eq!(&new_data[..old_data.len()], &old_data[..]);
-    let next = format!("dagger-{}", old_data.len());
+    let last_round = |m: &serde_json::Value| {
+        m["rounds"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r["round"].as_u64().unwrap())
+            .max()
+            .unwrap()
+    };
+    // Named after the run's last round (not its data's count, which holds the model data).
+    let next = format!("dagger-{}", last_round(&metrics) + 1);
     assert_eq!(new_data[old_data.len()]["source"], next.as_str());
     assert!(more.join("data").join(&next).join("dataset.toml").exists());
     let rounds = m["rounds"].as_array().unwrap();
     assert_eq!(rounds.len(), metrics["rounds"].as_array().unwrap().len() + 2);
     assert!(!rounds[rounds.len() - 2]["final_fit"].as_bool().unwrap());
+    assert_eq!(
+        rounds[rounds.len() - 2]["round"].as_u64(),
+        Some(last_round(&metrics) + 1)
+    );
+    // A refit of that refit goes on from its rounds, from its last policy checkpoint.
+    let chain = dir.path("chain");
+    Proc::spawn(
+        "gaitd-train",
+        &[
+            "refit",
+            "--run",
+            &more_s,
+            "--out",
+            &chain.display().to_string(),
+            "--preset",
+            "smoke",
+            "--rounds",
+            "1",
+        ],
+    )
+    .wait(Duration::from_secs(300))
+    .assert_success();
+    let c: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(chain.join("report/metrics.json")).unwrap()).unwrap();
+    let chained = format!("dagger-{}", last_round(&m) + 1);
+    let c_data = c["data"].as_array().unwrap();
+    assert_eq!(c_data[new_data.len()]["source"], chained.as_str());
+    assert_eq!(c["rounds_added"].as_u64(), Some(2));
     let dm = gaitd_weights::load(&more.join("weights")).unwrap();
     assert_eq!(dm.manifest.normalisation, run_weights.manifest.normalisation);
     assert_ne!(dm.estimator, run_weights.estimator);

@@ -227,14 +227,14 @@ fn fingerprint_of_random_weights() {
 #[test]
 fn fingerprint_of_trained_weights() {
     let want = [
-        0x1747b61cb29e2019,
-        0x1747b61cb29e2019,
-        0x08a22826a2323661,
-        0x08a22826a2323661,
-        0xa687818b5bed237a,
-        0x14b8e473868afcd5,
-        0x4cc8ec6ce57a9534,
-        0x2c4e0b0fbc8996cc,
+        0x3592ebbc3af19605,
+        0x3592ebbc3af19605,
+        0xa28ff7f6ba115510,
+        0xa28ff7f6ba115510,
+        0x5775f582688d2f8c,
+        0x89fa8500ee9ce9ae,
+        0x5dca0fea16dd91c9,
+        0x4ccee3e3d6a39ad7,
     ];
     check("trained", &fingerprint(&trained()), &want);
 }

@@ -593,6 +593,12 @@ struct Learning {
     rounds: Vec<Round>,
 }
 
+/// The number of the next round or final fit: on from the last (round 0 is the cloning), so
+/// that a refit's rounds and checkpoints go on from its run's.
+fn next_round(rounds: &[Round]) -> usize {
+    rounds.iter().map(|r| r.round + 1).max().unwrap_or(0)
+}
+
 /// DAgger round `r`: the clone drives (the expert's share β halving each round), the expert
 /// labels; the episodes join the corpus, the estimator and then the policy train on, and the
 /// check runs.
@@ -609,6 +615,9 @@ fn dagger_round(
     let d = clone_dreamer(p, &l.corpus, &l.policy, &l.estimator_net)?;
     let model = dagger::model(&d)?;
     let dir = out.join(format!("data/dagger-{r}"));
+    // Episode ids and the split follow the data's position (a refit's rounds come after the
+    // run's model data), the name and seeds the round's number.
+    let source = l.data.len();
     let size = CollectSize {
         episodes: p.dagger_episodes,
         episode_s: p.dagger_episode_s,
@@ -632,9 +641,10 @@ fn dagger_round(
     };
     gaitd_expert::collect::collect_opts(&dir, &size, p.seed + r as u64, expert, &opts)
         .map_err(anyhow::Error::msg)?;
-    let new = dataset::load(&dir, r)?;
+    let new = dataset::load(&dir, source)?;
     l.data.push(summary(&format!("dagger-{r}"), &new));
-    l.corpus.extend(new, p.holdout, targets::split_seed(p.seed, r));
+    l.corpus
+        .extend(new, p.holdout, targets::split_seed(p.seed, source));
     clock.lap(&format!("dagger {r} rollouts"));
     // The estimator trains on the clone's states too (it reads frames without its own slot),
     // then every frame gets its new estimate, so the policy trains on what it will be given.
@@ -819,7 +829,7 @@ fn finish(
     // 5. The policy on the whole aggregate once more: every round so far trained a few epochs
     // on a growing set, so the last round's data was seen least.
     if p.final_policy_epochs > 0 {
-        let r = rounds.len();
+        let r = next_round(&rounds);
         let (net, lr) = if p.final_policy_fresh {
             (&roles::PolicyNet::new(&p.hidden)?, 1e-3)
         } else {
@@ -994,11 +1004,16 @@ pub fn refit(
     }
     std::fs::create_dir_all(partial.join("checkpoints")).with_context(|| format!("{}", partial.display()))?;
     link_tree(&run.join("data"), &partial.join("data"))?;
-    let last = old.rounds.len().saturating_sub(1);
     let mut policy_net = roles::PolicyNet::new(&p.hidden)?;
     // A kept policy is never trained here, so the run's checkpoint is not needed.
     if kept.is_none() {
-        let ckpt = run.join(format!("checkpoints/policy-{last}.safetensors"));
+        let Some(last) = old.rounds.last() else {
+            bail!(
+                "{}: the run trained no policy of its own (a --policy-of refit): refit the run it kept the policy of",
+                run.display()
+            );
+        };
+        let ckpt = run.join(format!("checkpoints/policy-{}.safetensors", last.round));
         policy_net
             .load(&ckpt)
             .with_context(|| format!("{}", ckpt.display()))?;
@@ -1033,7 +1048,7 @@ pub fn refit(
     // The run's model data is reused; a run without gets the preset's, and a kept policy its
     // own beside the run's (where the planner around that policy goes).
     let new_model_data = kept.is_some() || !l.data.iter().any(|d| d.source.starts_with("model-"));
-    let first = l.data.len();
+    let first = next_round(&l.rounds);
     for r in first..first + more_rounds {
         dagger_round(&partial, p, &expert, r, &mut l, &check, &mut clock)?;
     }

@@ -51,11 +51,13 @@ pub fn markdown(m: &Metrics) -> String {
             s,
             "Refit (`gaitd-train refit`) of run `{run}`: its data, DAgger rounds and estimator{added}; the final policy fit and the dynamics, reward and value are this preset's. The stages below are the run's, then the refit's.\n",
             added = if m.rounds_added > 0 {
-                let last = m.rounds.iter().filter(|r| !r.final_fit).count().saturating_sub(1);
+                // The chain's added rounds are its last DAgger rounds, by their numbers.
+                let dagger: Vec<usize> = m.rounds.iter().filter(|r| !r.final_fit).map(|r| r.round).collect();
+                let added = &dagger[dagger.len().saturating_sub(m.rounds_added)..];
+                let (first, last) = (added.first().copied().unwrap_or(0), added.last().copied().unwrap_or(0));
                 format!(
-                    ", then {} DAgger rounds more ({}–{last}, `--rounds`, training on from them)",
-                    m.rounds_added,
-                    (last + 1).saturating_sub(m.rounds_added)
+                    ", then {} DAgger rounds more ({first}–{last}, `--rounds`, training on from them)",
+                    m.rounds_added
                 )
             } else {
                 String::new()
