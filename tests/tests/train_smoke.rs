@@ -313,6 +313,44 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
         std::fs::read_to_string(kept.join("report/metrics.md")).unwrap(),
         report
     );
+    // The same fit started from the kept refit's model checkpoints trains on from there: its
+    // first epoch's training loss is below the fresh nets' (the held-out loss of a net that
+    // overfits these few episodes may not be).
+    let warm = dir.path("warm");
+    let warm_s = warm.display().to_string();
+    Proc::spawn(
+        "gaitd-train",
+        &[
+            "refit",
+            "--run",
+            &out_s,
+            "--out",
+            &warm_s,
+            "--preset",
+            "smoke",
+            "--policy-of",
+            &more_w,
+            "--models-from",
+            &kept_s,
+        ],
+    )
+    .wait(Duration::from_secs(300))
+    .assert_success();
+    let wm: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(warm.join("report/metrics.json")).unwrap()).unwrap();
+    assert_eq!(wm["models_from"], kept_s.as_str());
+    for role in ["dynamics", "reward", "value"] {
+        let first = |m: &serde_json::Value| m[role]["curve"]["train"][0].as_f64().unwrap();
+        assert!(
+            first(&wm) < first(&km),
+            "{role}: {} against fresh {}",
+            first(&wm),
+            first(&km)
+        );
+    }
+    assert!(std::fs::read_to_string(warm.join("report/metrics.md"))
+        .unwrap()
+        .contains("(`--models-from`)"));
     let no_run = dir.path("no-run").display().to_string();
     let bad = Proc::spawn("gaitd-train", &["report", "--run", &no_run]).wait(Duration::from_secs(60));
     assert_eq!(bad.status.and_then(|s| s.code()), Some(1), "{}", bad.stderr);
@@ -332,6 +370,10 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
             "--policy-of keeps that policy",
         ),
         (vec!["--policy-of", &absent], "no-weights"),
+        (
+            vec!["--policy-of", &more_w, "--models-from", &absent],
+            "--models-from",
+        ),
     ] {
         let out2 = dir.path("kept-bad").display().to_string();
         let mut a = vec!["refit", "--run", &out_s, "--out", &out2, "--preset", "smoke"];

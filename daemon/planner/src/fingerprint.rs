@@ -227,14 +227,14 @@ fn fingerprint_of_random_weights() {
 #[test]
 fn fingerprint_of_trained_weights() {
     let want = [
-        0x3592ebbc3af19605,
-        0x3592ebbc3af19605,
-        0xa28ff7f6ba115510,
-        0xa28ff7f6ba115510,
-        0x5775f582688d2f8c,
-        0x89fa8500ee9ce9ae,
-        0x5dca0fea16dd91c9,
-        0x4ccee3e3d6a39ad7,
+        0xf025281ba3d036f6,
+        0xf025281ba3d036f6,
+        0x6fc93744d7ee2855,
+        0x6fc93744d7ee2855,
+        0x4cc062cdf8e0ed6f,
+        0x01f0e65a1b9af288,
+        0x8932e2ff4a1e910b,
+        0xe79d2b6354515464,
     ];
     check("trained", &fingerprint(&trained()), &want);
 }

@@ -84,7 +84,7 @@ pub fn manifest(p: &Preset, c: &Corpus, m: &Metrics) -> gaitd_weights::Manifest 
             None => Some(m.rounds.iter().filter(|r| r.round > 0 && !r.final_fit).count() as u32),
         },
         notes: Some(format!(
-            "expert: gait-conditioned convex MPC; value: Monte-Carlo returns per term, falls terminal{}{}",
+            "expert: gait-conditioned convex MPC; value: Monte-Carlo returns per term, falls terminal{}{}{}",
             m.refit_of
                 .as_ref()
                 .map(|r| format!("; refit of run {r} (gaitd-train refit)"))
@@ -97,6 +97,10 @@ pub fn manifest(p: &Preset, c: &Corpus, m: &Metrics) -> gaitd_weights::Manifest 
                     kept.and_then(|t| t.tool.as_deref()).unwrap_or("no training summary"),
                     kept.and_then(|t| t.dagger_rounds).map_or("?".into(), |n| n.to_string()),
                 ))
+                .unwrap_or_default(),
+            m.models_from
+                .as_ref()
+                .map(|r| format!("; dynamics, reward and value trained on from the checkpoints of run {r}"))
                 .unwrap_or_default()
         )),
         metrics,

@@ -69,6 +69,11 @@ enum Cmd {
         /// model data collected with that policy (no --rounds; no final policy fit).
         #[arg(long)]
         policy_of: Option<PathBuf>,
+        /// Start the dynamics, reward and value from this run's checkpoints
+        /// (checkpoints/{dynamics,reward,value}.safetensors, the same hidden sizes) instead of
+        /// fresh nets: they train on, with the preset's epochs, on this refit's data.
+        #[arg(long)]
+        models_from: Option<PathBuf>,
     },
     /// The cloned policy in closed loop through the real processes (`gaitd --mode policy`
     /// beside `gaitd-sim --lockstep`): the named gaits at each speed and random gait vectors.
@@ -250,6 +255,7 @@ fn main() -> ExitCode {
             preset,
             rounds,
             policy_of,
+            models_from,
         } => {
             let p = match Preset::load(&preset) {
                 Ok(p) => p,
@@ -260,7 +266,14 @@ fn main() -> ExitCode {
             };
             finished(
                 &out,
-                pipeline::refit(&run, &out, &p, rounds, policy_of.as_deref()),
+                pipeline::refit(
+                    &run,
+                    &out,
+                    &p,
+                    rounds,
+                    policy_of.as_deref(),
+                    models_from.as_deref(),
+                ),
             )
         }
         Cmd::Report { run } => match report(&run) {

@@ -323,6 +323,10 @@ pub struct Metrics {
     /// kept, and their own training summary.
     #[serde(default)]
     pub policy_of: Option<PolicyOf>,
+    /// Set by `refit --models-from RUN`: the run whose checkpoints the dynamics, reward and
+    /// value trained on from.
+    #[serde(default)]
+    pub models_from: Option<String>,
 }
 
 /// The weights a refit kept the policy of (`refit --policy-of DIR`).
@@ -572,6 +576,7 @@ pub fn run(out: &Path, p: &Preset, expert: &ExpertConfig, deadline: Option<Syste
         refit_of: None,
         rounds_added: 0,
         policy_of: None,
+        models_from: None,
         deadline: deadline.map(|at| DeadlineStop {
             at: at.duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs()),
             rounds_run,
@@ -797,6 +802,8 @@ struct SoFar {
     rounds_added: usize,
     deadline: Option<DeadlineStop>,
     policy_of: Option<PolicyOf>,
+    /// `refit --models-from`: the run whose model checkpoints the models start from.
+    models_from: Option<std::path::PathBuf>,
 }
 
 /// The stages after the DAgger rounds, shared by `run` and `refit`: the policy's final fit on
@@ -882,9 +889,29 @@ fn finish(
         stop_at: ends.map(|e| e[i]),
         ..opts
     };
-    let (reward, rm) = roles::train_reward(corpus, &ret, &p.hidden, &until(0), Some(&ck("reward")))?;
+    let init = |role: &str| {
+        so_far
+            .models_from
+            .as_deref()
+            .map(|d| roles::model_checkpoint(d, role))
+    };
+    let (reward, rm) = roles::train_reward(
+        corpus,
+        &ret,
+        &p.hidden,
+        &until(0),
+        Some(&ck("reward")),
+        init("reward").as_deref(),
+    )?;
     clock.lap("reward");
-    let (value, vm) = roles::train_value(corpus, &ret, &p.hidden, &until(1), Some(&ck("value")))?;
+    let (value, vm) = roles::train_value(
+        corpus,
+        &ret,
+        &p.hidden,
+        &until(1),
+        Some(&ck("value")),
+        init("value").as_deref(),
+    )?;
     clock.lap("value");
     // Scored as the planner rolls out: the estimator fills the rolled-out velocity.
     let estimator = Estimator::new(&estimator_net, &normalisation(corpus), Kernel::best())?;
@@ -895,6 +922,7 @@ fn finish(
         &until(2),
         Some(&ck("dynamics")),
         Some(&estimator),
+        init("dynamics").as_deref(),
     )?;
     clock.lap("dynamics");
     if let Some(d) = so_far.deadline.as_mut().filter(|_| deadline.is_some()) {
@@ -930,6 +958,7 @@ fn finish(
         rounds_added: so_far.rounds_added,
         deadline: so_far.deadline,
         policy_of: so_far.policy_of,
+        models_from: so_far.models_from.map(|d| d.display().to_string()),
     };
     let weights = out.join("weights");
     crate::export::write(
@@ -965,9 +994,13 @@ pub fn refit(
     p: &Preset,
     more_rounds: usize,
     policy_of: Option<&Path>,
+    models_from: Option<&Path>,
 ) -> Result<Metrics> {
     if policy_of.is_some() && more_rounds > 0 {
         bail!("--policy-of keeps that policy: it takes no --rounds ({more_rounds} given)");
+    }
+    if let Some(d) = models_from {
+        roles::check_model_checkpoints(d, &p.hidden).context("--models-from")?;
     }
     // Nor a final fit of it.
     let kept_p;
@@ -1065,6 +1098,7 @@ pub fn refit(
             old.estimator
         },
         policy_of: kept,
+        models_from: models_from.map(Path::to_path_buf),
         stages: old.stages,
         seconds: old.total_s,
         // A refit of a refit names the whole chain.

@@ -64,6 +64,12 @@ pub fn markdown(m: &Metrics) -> String {
             }
         );
     }
+    if let Some(from) = &m.models_from {
+        let _ = writeln!(
+            s,
+            "The dynamics, reward and value trained on from the checkpoints of run `{from}` (`--models-from`), not from fresh nets: their curves below start where that fit left them.\n"
+        );
+    }
     if let Some(d) = &m.deadline {
         let _ = writeln!(
             s,

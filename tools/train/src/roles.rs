@@ -11,7 +11,7 @@
 use std::ops::Range;
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::Tensor;
 use gaitd_weights::obs::{slot, ACTION_DIM, HISTORY, OBS_DIM};
 use gaitd_weights::Network;
@@ -314,6 +314,7 @@ pub fn train_dynamics(
     opts: &FitOptions,
     ckpt: Option<&Path>,
     estimator: Option<&gaitd_planner::Estimator>,
+    init: Option<&Path>,
 ) -> Result<(Network, DynamicsMetrics)> {
     let h = horizon.max(1);
     let tr = c.samples(&c.train, |_| h);
@@ -328,7 +329,7 @@ pub fn train_dynamics(
     let (dmean, dstd) = crate::targets::moments(deltas, 1e-6);
     let dmean: [f32; OBS_DIM] = std::array::from_fn(|j| dmean[j] * mask[j]);
     let dstd: [f32; OBS_DIM] = std::array::from_fn(|j| if mask[j] > 0.0 { dstd[j] } else { 0.0 });
-    let (vars, net) = new_net(&hidden_sizes(IN, hidden, OBS_DIM))?;
+    let (vars, net) = start_net("dynamics", &hidden_sizes(IN, hidden, OBS_DIM), init)?;
     let row = |v: &[f32]| tensor(v.to_vec(), 1, OBS_DIM);
     let (t_mean, t_std, t_mask) = (row(&c.mean)?, row(&c.std)?, row(&mask)?);
     let (t_dmean, t_dstd) = (row(&dmean)?, row(&dstd)?);
@@ -588,10 +589,11 @@ fn regress<const K: usize>(
     hidden: &[usize],
     opts: &FitOptions,
     ckpt: Option<&Path>,
+    init: Option<&Path>,
 ) -> Result<(Network, TermMetrics)> {
     let (tr, _) = samples;
     let stats = crate::targets::moments(tr.iter().map(|&(e, t)| target(e, t)), 1e-9);
-    let net = new_net(&hidden_sizes(cols, hidden, K))?;
+    let net = start_net(label, &hidden_sizes(cols, hidden, K), init)?;
     regress_on(label, &net, stats, samples, cols, input, target, None, opts, ckpt)
 }
 
@@ -794,12 +796,50 @@ pub fn estimate_error(c: &Corpus) -> (Vec<f64>, Vec<f64>) {
     (r2(&p, &y, 3), rmse(&p, &y, 3))
 }
 
+/// The planner's models (reward, value, dynamics) and their layer sizes.
+pub fn model_nets(hidden: &[usize]) -> [(&'static str, Vec<usize>); 3] {
+    [
+        ("reward", hidden_sizes(IN, hidden, crate::targets::TERMS)),
+        ("value", hidden_sizes(OBS_DIM, hidden, crate::targets::TERMS)),
+        ("dynamics", hidden_sizes(IN, hidden, OBS_DIM)),
+    ]
+}
+
+/// The checkpoint `refit --models-from DIR` starts `role` from.
+pub fn model_checkpoint(dir: &Path, role: &str) -> std::path::PathBuf {
+    dir.join("checkpoints").join(format!("{role}.safetensors"))
+}
+
+/// Every model checkpoint of `dir` loads into the nets of `hidden` (checked before a refit
+/// spends its time on data).
+pub fn check_model_checkpoints(dir: &Path, hidden: &[usize]) -> Result<()> {
+    for (role, sizes) in model_nets(hidden) {
+        start_net(role, &sizes, Some(&model_checkpoint(dir, role)))?;
+    }
+    Ok(())
+}
+
+/// A fresh net, or one with the parameters of the checkpoint `init` to train on from.
+fn start_net(
+    role: &str,
+    sizes: &[usize],
+    init: Option<&Path>,
+) -> Result<(candle_nn::VarMap, crate::mlp::Mlp)> {
+    let (mut vars, net) = new_net(sizes)?;
+    if let Some(p) = init {
+        vars.load(p)
+            .with_context(|| format!("{role} from {} (layer sizes {sizes:?})", p.display()))?;
+    }
+    Ok((vars, net))
+}
+
 pub fn train_reward(
     c: &Corpus,
     ret: &Returns,
     hidden: &[usize],
     opts: &FitOptions,
     ckpt: Option<&Path>,
+    init: Option<&Path>,
 ) -> Result<(Network, TermMetrics)> {
     let tr = c.samples(&c.train, |_| 1);
     let va = c.samples(&c.val, |_| 1);
@@ -808,7 +848,17 @@ pub fn train_reward(
         x.extend_from_slice(&c.episodes[e].executed[t]);
     };
     let target = |e: usize, t: usize| ret.rewards[e][t];
-    regress("reward", (&tr, &va), IN, &input, &target, hidden, opts, ckpt)
+    regress(
+        "reward",
+        (&tr, &va),
+        IN,
+        &input,
+        &target,
+        hidden,
+        opts,
+        ckpt,
+        init,
+    )
 }
 
 pub fn train_value(
@@ -817,6 +867,7 @@ pub fn train_value(
     hidden: &[usize],
     opts: &FitOptions,
     ckpt: Option<&Path>,
+    init: Option<&Path>,
 ) -> Result<(Network, TermMetrics)> {
     let pick = |eps: &[usize]| -> Vec<(usize, usize)> {
         eps.iter()
@@ -826,7 +877,17 @@ pub fn train_value(
     let (tr, va) = (pick(&c.train), pick(&c.val));
     let input = |e: usize, t: usize, x: &mut Vec<f32>| x.extend_from_slice(&c.norm[e][t]);
     let target = |e: usize, t: usize| ret.returns[e][t];
-    regress("value", (&tr, &va), OBS_DIM, &input, &target, hidden, opts, ckpt)
+    regress(
+        "value",
+        (&tr, &va),
+        OBS_DIM,
+        &input,
+        &target,
+        hidden,
+        opts,
+        ckpt,
+        init,
+    )
 }
 
 #[cfg(test)]
@@ -841,6 +902,41 @@ mod tests {
         }
         assert_eq!(physical_mask(), planner);
         assert_eq!(physical_mask().iter().sum::<f32>() as usize, slot::PREDICTED_LEN);
+    }
+
+    #[test]
+    fn model_checkpoints_start_the_nets_they_fit_and_no_others() {
+        let dir = std::env::temp_dir().join(format!("gaitd-train-model-ckpt-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("checkpoints")).unwrap();
+        let hidden = [16, 8];
+        let mut saved = Vec::new();
+        for (role, sizes) in model_nets(&hidden) {
+            let (vars, net) = new_net(&sizes).unwrap();
+            vars.save(model_checkpoint(&dir, role)).unwrap();
+            saved.push((role, sizes, net));
+        }
+        check_model_checkpoints(&dir, &hidden).unwrap();
+        // Started from the checkpoint, a net computes the saved one's function, not a fresh one's.
+        for (role, sizes, net) in &saved {
+            let x = Tensor::ones((2, sizes[0]), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
+            let (_, started) = start_net(role, sizes, Some(&model_checkpoint(&dir, role))).unwrap();
+            let (_, fresh) = start_net(role, sizes, None).unwrap();
+            let diff = |a: &crate::mlp::Mlp| {
+                let d = (net.forward(&x).unwrap() - a.forward(&x).unwrap()).unwrap();
+                d.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+            };
+            assert_eq!(diff(&started), 0.0, "{role}");
+            assert!(diff(&fresh) > 0.0, "{role}");
+        }
+        let e = format!("{:#}", check_model_checkpoints(&dir, &[32, 8]).unwrap_err());
+        assert!(
+            e.contains("reward from") && e.contains("reward.safetensors"),
+            "{e}"
+        );
+        std::fs::remove_file(model_checkpoint(&dir, "value")).unwrap();
+        let e = format!("{:#}", check_model_checkpoints(&dir, &hidden).unwrap_err());
+        assert!(e.contains("value from") && e.contains("value.safetensors"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
