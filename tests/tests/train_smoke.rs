@@ -56,7 +56,8 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
     assert!(again.stderr.contains("exists"), "{}", again.stderr);
 
     // The held-out set replayed through the daemon's policy path gives the error the
-    // training measured with candle on the same ticks.
+    // training measured with candle on the same ticks (both score the clipped action the
+    // daemon sends; only float rounding differs).
     let eval = Proc::spawn("gaitd-train", &["evaluate", "--run", &out_s]).wait(Duration::from_secs(120));
     eval.assert_success();
     let rows: serde_json::Value =
@@ -72,7 +73,7 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
         .unwrap();
     let replayed = rows[2]["relative_action_error"].as_f64().unwrap();
     assert!(
-        trained.is_finite() && (replayed - trained).abs() <= 0.02 * trained.max(1e-3),
+        trained.is_finite() && (replayed - trained).abs() <= 1e-3 * trained.max(1e-3),
         "replayed {replayed} against trained {trained}\n{}",
         eval.stdout
     );

@@ -227,14 +227,14 @@ fn fingerprint_of_random_weights() {
 #[test]
 fn fingerprint_of_trained_weights() {
     let want = [
-        0xf025281ba3d036f6,
-        0xf025281ba3d036f6,
-        0x6fc93744d7ee2855,
-        0x6fc93744d7ee2855,
-        0x4cc062cdf8e0ed6f,
-        0x01f0e65a1b9af288,
-        0x8932e2ff4a1e910b,
-        0xe79d2b6354515464,
+        0x087f2671b76b679e,
+        0x087f2671b76b679e,
+        0x6f2b0135a9dd2b58,
+        0x6f2b0135a9dd2b58,
+        0x754425bb03682afd,
+        0x55bbf05cfc538ae2,
+        0xde5ecea51c60f91c,
+        0x11f34671e3826b37,
     ];
     check("trained", &fingerprint(&trained()), &want);
 }

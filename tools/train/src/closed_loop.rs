@@ -362,11 +362,36 @@ pub fn run(
         .collect()
 }
 
-/// The expert's cells (`tools/expert/results/expert_eval.csv`, the torque-driven grid).
-/// One cell of the expert's grid: gait, speed, fell, forward-speed error, CoT.
-pub type ExpertCell = (String, f64, bool, f64, Option<f64>);
+/// One cell of the expert's evaluation grid (`tools/expert/results/expert_eval.csv`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExpertCell {
+    pub gait: String,
+    pub speed: f64,
+    pub fell: bool,
+    pub vx_err: f64,
+    pub cot: Option<f64>,
+}
 
-pub fn expert_grid(csv: &Path) -> Result<Vec<ExpertCell>> {
+/// The expert's two named-gait grids: driving torques (its own controller, the reference
+/// the acceptance compares with) and through the clone's action space (its joint targets
+/// under the weights' Kp/Kd, what a perfect clone could at best reproduce).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ExpertGrid {
+    pub torque: Vec<ExpertCell>,
+    pub action_space: Vec<ExpertCell>,
+}
+
+impl ExpertGrid {
+    fn find<'a>(cells: &'a [ExpertCell], gait: &str, speed: f64) -> Option<&'a ExpertCell> {
+        cells
+            .iter()
+            .find(|e| e.gait == gait && (e.speed - speed).abs() < 1e-6)
+    }
+}
+
+/// The `grid` and `grid_action_space` rows of the expert's results; a row with fewer fields
+/// than the header is refused with its line number.
+pub fn expert_grid(csv: &Path) -> Result<ExpertGrid> {
     let text = std::fs::read_to_string(csv).with_context(|| format!("{}", csv.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().context("empty csv")?.split(',').collect();
@@ -384,25 +409,36 @@ pub fn expert_grid(csv: &Path) -> Result<Vec<ExpertCell>> {
         col("vx_err")?,
         col("cot")?,
     );
-    let mut out = Vec::new();
-    for l in lines {
+    let mut out = ExpertGrid::default();
+    for (i, l) in lines.enumerate() {
         let v: Vec<&str> = l.split(',').collect();
-        if v[suite] != "grid" {
-            continue;
+        if v.len() < header.len() {
+            anyhow::bail!(
+                "{} line {}: {} fields, the header has {}",
+                csv.display(),
+                i + 2,
+                v.len(),
+                header.len()
+            );
         }
-        out.push((
-            v[gait].to_string(),
-            v[speed].parse().unwrap_or(f64::NAN),
-            v[fell] == "true",
-            v[vx_err].parse().unwrap_or(f64::NAN),
-            v[cot].parse().ok(),
-        ));
+        let into = match v[suite] {
+            "grid" => &mut out.torque,
+            "grid_action_space" => &mut out.action_space,
+            _ => continue,
+        };
+        into.push(ExpertCell {
+            gait: v[gait].to_string(),
+            speed: v[speed].parse().unwrap_or(f64::NAN),
+            fell: v[fell] == "true",
+            vx_err: v[vx_err].parse().unwrap_or(f64::NAN),
+            cot: v[cot].parse().ok(),
+        });
     }
     Ok(out)
 }
 
 /// The report: the grid beside the expert's, and the random gaits' survival.
-pub fn markdown(cells: &[Cell], expert: &[ExpertCell], daemon: &Daemon, cpu: &str) -> String {
+pub fn markdown(cells: &[Cell], expert: &ExpertGrid, daemon: &Daemon, cpu: &str) -> String {
     let Daemon {
         driver,
         config,
@@ -419,28 +455,35 @@ pub fn markdown(cells: &[Cell], expert: &[ExpertCell], daemon: &Daemon, cpu: &st
     let _ = writeln!(s, "# {title} in closed loop through the real processes\n");
     let _ = writeln!(
         s,
-        "`gaitd {}{} --lockstep` beside `gaitd-sim --lockstep`, weights `{}`, machine {cpu}. Lying start, stand, WALK at {WALK_AT_S} s with {gait}, speed ramped at {ACCEL} m/s², {SETTLE_S} s to settle, then the window. Expert: `tools/expert/results/expert_eval.csv` (torque drive).\n",
+        "`gaitd {}{} --lockstep` beside `gaitd-sim --lockstep`, weights `{}`, machine {cpu}. Lying start, stand, WALK at {WALK_AT_S} s with {gait}, speed ramped at {ACCEL} m/s², {SETTLE_S} s to settle, then the window. Expert: `tools/expert/results/expert_eval.csv`, driving torques (ratio: the acceptance's) and through the clone's action space (its joint targets under Kp/Kd: the best a perfect clone could reproduce).\n",
         driver.daemon_args().join(" "),
         config.map_or(String::new(), |c| format!(" --config {}", c.display())),
         weights.display()
     );
     let l = driver.label();
-    let _ = writeln!(s, "| gait | speed | {l} fell | {l} vx err | expert fell | expert vx err | ratio | {l} CoT | expert CoT |\n|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "| gait | speed | {l} fell | {l} vx err | expert fell | expert vx err | ratio | expert (action space) vx err | ratio to it | {l} CoT | expert CoT |\n|---|---|---|---|---|---|---|---|---|---|---|");
     for c in cells.iter().filter(|c| c.spec.name != "random") {
-        let e = expert
-            .iter()
-            .find(|e| e.0 == c.spec.name && (e.1 - c.spec.speed).abs() < 1e-6);
+        let e = ExpertGrid::find(&expert.torque, &c.spec.name, c.spec.speed);
+        let a = ExpertGrid::find(&expert.action_space, &c.spec.name, c.spec.speed);
         let f = |o: Option<f64>| o.map_or("—".into(), |v| format!("{v:.2}"));
         let r = &c.result;
         let (ef, ee, ec) = e.map_or(("?".into(), "?".into(), "?".into()), |e| {
-            (e.2.to_string(), format!("{:.3}", e.3), f(e.4))
+            (e.fell.to_string(), format!("{:.3}", e.vx_err), f(e.cot))
         });
-        let ratio = e
-            .filter(|e| !e.2 && !r.fell)
-            .map_or("—".into(), |e| format!("{:.2}", r.vx_err / e.3));
+        let ratio = |e: Option<&ExpertCell>| {
+            e.filter(|e| !e.fell && !r.fell)
+                .map_or("—".into(), |e| format!("{:.2}", r.vx_err / e.vx_err))
+        };
+        let ae = a.map_or("?".into(), |a| {
+            if a.fell {
+                "fell".into()
+            } else {
+                format!("{:.3}", a.vx_err)
+            }
+        });
         let _ = writeln!(
             s,
-            "| {} | {:.1} | {} | {} | {ef} | {ee} | {ratio} | {} | {ec} |",
+            "| {} | {:.1} | {} | {} | {ef} | {ee} | {} | {ae} | {} | {} | {ec} |",
             c.spec.name,
             c.spec.speed,
             if r.fell {
@@ -453,6 +496,8 @@ pub fn markdown(cells: &[Cell], expert: &[ExpertCell], daemon: &Daemon, cpu: &st
             } else {
                 format!("{:.3}", r.vx_err)
             },
+            ratio(e),
+            ratio(a),
             if r.fell { "—".into() } else { f(r.cot) }
         );
     }
@@ -484,4 +529,67 @@ pub fn bin_dir() -> Result<PathBuf> {
         .parent()
         .context("binary directory")?
         .to_path_buf())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn csv_path() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../expert/results/expert_eval.csv")
+    }
+
+    #[test]
+    fn the_report_puts_each_cell_beside_both_expert_grids() {
+        let grid = expert_grid(&csv_path()).unwrap();
+        assert_eq!((grid.torque.len(), grid.action_space.len()), (16, 16));
+        let t = ExpertGrid::find(&grid.torque, "bound", 1.5).unwrap().clone();
+        let a = ExpertGrid::find(&grid.action_space, "bound", 1.5)
+            .unwrap()
+            .clone();
+        assert!(!t.fell && !a.fell && t.vx_err != a.vx_err, "{t:?} {a:?}");
+        let cell = Cell {
+            spec: CellSpec {
+                name: "bound".into(),
+                theta: [0.0, 0.5, 0.0],
+                freq_hz: 3.0,
+                speed: 1.5,
+                window_s: 20.0,
+            },
+            result: CellResult {
+                vx_err: 2.0 * t.vx_err,
+                cot: Some(2.0),
+                ..Default::default()
+            },
+        };
+        let daemon = Daemon {
+            driver: Driver::Policy,
+            config: None,
+            weights: Path::new("w"),
+        };
+        let md = markdown(&[cell], &grid, &daemon, "cpu");
+        let row = md.lines().find(|l| l.starts_with("| bound |")).unwrap();
+        let want = format!(
+            "| {:.3} | 2.00 | {:.3} | {:.2} |",
+            t.vx_err,
+            a.vx_err,
+            2.0 * t.vx_err / a.vx_err
+        );
+        assert!(row.contains(&want), "{row}\nwanted {want}");
+    }
+
+    #[test]
+    fn a_short_expert_row_is_refused_with_its_line() {
+        let dir = std::env::temp_dir().join(format!("gaitd-train-expert-csv-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("e.csv");
+        std::fs::write(
+            &p,
+            "suite,gait,speed,fell,vx_err,cot\ngrid,trot,0.5,false,0.02,1.5\ngrid,trot\n",
+        )
+        .unwrap();
+        let e = expert_grid(&p).unwrap_err().to_string();
+        assert!(e.contains("line 3") && e.contains("2 fields"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -244,10 +244,14 @@ pub fn train_policy(
     let (mut se, mut n) = ([0f64; ACTION_DIM], 0usize);
     let (mut s1, mut s2) = ([0f64; ACTION_DIM], [0f64; ACTION_DIM]);
     let all: Vec<usize> = (0..va.len()).collect();
+    let clip = gaitd_expert::action_space::ActionSpace::default().clip as f32;
     for chunk in all.chunks(2048) {
         let (x, y) = batch(&va, chunk)?;
-        let p: Vec<f32> = net.forward(&x)?.flatten_all()?.to_vec1()?;
+        let mut p: Vec<f32> = net.forward(&x)?.flatten_all()?.to_vec1()?;
         let y: Vec<f32> = y.flatten_all()?.to_vec1()?;
+        for row in p.chunks_mut(ACTION_DIM) {
+            deployed_action(row, clip);
+        }
         for r in 0..chunk.len() {
             for j in 0..ACTION_DIM {
                 let (pv, yv) = (p[r * ACTION_DIM + j] as f64, y[r * ACTION_DIM + j] as f64);
@@ -269,6 +273,18 @@ pub fn train_policy(
             curve,
         },
     ))
+}
+
+/// The action the daemon sends for a policy output (`Model::policy_action`): clamped to the
+/// action space's clip, all zero if any entry is not finite. The held-out error scores this,
+/// so it is the error the daemon's path gives on the same ticks.
+pub fn deployed_action(a: &mut [f32], clip: f32) {
+    for v in a.iter_mut() {
+        *v = v.clamp(-clip, clip);
+    }
+    if !a.iter().all(|v| v.is_finite()) {
+        a.fill(0.0);
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -902,6 +918,35 @@ mod tests {
         }
         assert_eq!(physical_mask(), planner);
         assert_eq!(physical_mask().iter().sum::<f32>() as usize, slot::PREDICTED_LEN);
+    }
+
+    #[test]
+    fn the_held_out_action_is_the_one_the_daemon_sends() {
+        let mut d = gaitd_weights::random(7, &[32, 16]).unwrap();
+        let clip = gaitd_expert::action_space::ActionSpace::default().clip as f32;
+        d.manifest.control.action_clip = clip;
+        // Outputs far past the clip on half the joints, inside it on the others.
+        let last = d.policy.layers.last_mut().unwrap();
+        last.weight.iter_mut().for_each(|w| *w *= 0.01);
+        for (j, b) in last.bias.iter_mut().enumerate() {
+            *b = if j % 2 == 0 { clip + 2.0 } else { -0.01 * j as f32 };
+        }
+        let model = gaitd_planner::Model::new(&d, gaitd_planner::PlannerConfig::realtime()).unwrap();
+        let mut ws = model.workspace();
+        let mut f = [0.1f32; OBS_DIM];
+        model.push_observation(&mut ws, &mut f);
+        let sent = model.policy_action(&mut ws);
+        // A fresh history is the first frame 30 times; this manifest's normalisation is (0, 1).
+        let x: Vec<f32> = (0..HISTORY).flat_map(|_| f).collect();
+        let mut ours = d.policy.forward_reference(&x);
+        assert!(ours.iter().any(|v| v.abs() > clip), "{ours:?}");
+        deployed_action(&mut ours, clip);
+        for (a, b) in sent.iter().zip(&ours) {
+            assert!((a - b).abs() < 1e-4, "{sent:?} against {ours:?}");
+        }
+        let mut bad = [0.5, f32::NAN, -9.0];
+        deployed_action(&mut bad, clip);
+        assert_eq!(bad, [0.0; 3]);
     }
 
     #[test]
