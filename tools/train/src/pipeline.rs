@@ -1,6 +1,7 @@
 //! `gaitd-train run`: collect → estimator → behaviour cloning → DAgger rounds → dynamics, reward, value →
 //! export → report, into a new directory. Every stage is timed.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
@@ -77,6 +78,11 @@ pub struct Preset {
     #[serde(default)]
     pub model_data_s: f64,
     pub model_epochs: usize,
+    /// Weights of the dynamics' loss per physical slot group (`roles::PHYSICAL`'s names; a
+    /// group not named weighs 1): a group the planner's rollouts need more can count more
+    /// than its share of slots gives it.
+    #[serde(default)]
+    pub dynamics_group_weights: BTreeMap<String, f32>,
     pub batch: usize,
     /// Samples per epoch (0: all).
     pub samples_per_epoch: usize,
@@ -149,6 +155,8 @@ impl Preset {
         if !(self.model_data_s.is_finite() && self.model_data_s >= 0.0) {
             bail!("preset field model_data_s must be >= 0");
         }
+        roles::dynamics_loss_weights(&self.dynamics_group_weights)
+            .context("preset field dynamics_group_weights")?;
         Ok(())
     }
 
@@ -203,6 +211,7 @@ impl Preset {
             // 40 take every 6-step error down 10-17 % more (results/experiments/planner-models/)
             // but 15 min more than the hour leaves on the slower machine.
             model_epochs: 16,
+            dynamics_group_weights: BTreeMap::new(),
             batch: 512,
             samples_per_epoch: 150_000,
             patience: 3,
@@ -918,7 +927,10 @@ fn finish(
     let (dynamics, dm) = roles::train_dynamics(
         corpus,
         &p.hidden,
-        p.horizon,
+        &roles::DynamicsLoss {
+            horizon: p.horizon,
+            weights: roles::dynamics_loss_weights(&p.dynamics_group_weights)?,
+        },
         &until(2),
         Some(&ck("dynamics")),
         Some(&estimator),
@@ -1281,6 +1293,14 @@ mod tests {
             serde_json::to_value(&back).unwrap(),
             serde_json::to_value(&full).unwrap()
         );
+        // A file with group weights reads back with them.
+        let weighted = Preset {
+            dynamics_group_weights: [("base_ang_vel".to_string(), 4.0)].into(),
+            ..full.clone()
+        };
+        std::fs::write(&file, toml::to_string(&weighted).unwrap()).unwrap();
+        let back = Preset::load(file.to_str().unwrap()).unwrap();
+        assert_eq!(back.dynamics_group_weights, weighted.dynamics_group_weights);
         let bad = Preset {
             holdout: 1.5,
             ..full.clone()
@@ -1302,6 +1322,20 @@ mod tests {
                     ..full.clone()
                 },
                 "model_data_s must be >= 0",
+            ),
+            (
+                Preset {
+                    dynamics_group_weights: [("base_rates".to_string(), 2.0)].into(),
+                    ..full.clone()
+                },
+                "dynamics_group_weights: \"base_rates\" is not a physical slot group",
+            ),
+            (
+                Preset {
+                    dynamics_group_weights: [("joint_vel".to_string(), 0.0)].into(),
+                    ..full.clone()
+                },
+                "dynamics_group_weights: joint_vel's weight must be finite and > 0, not 0",
             ),
         ] {
             let e = format!("{:#}", bad.validate().unwrap_err());

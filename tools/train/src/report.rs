@@ -130,6 +130,14 @@ pub fn markdown(m: &Metrics) -> String {
     }
     let d = &m.dynamics;
     s.push_str("\n## Dynamics (held out; RMS error in units of each slot's std)\n\n");
+    if !p.dynamics_group_weights.is_empty() {
+        let w: Vec<String> = p
+            .dynamics_group_weights
+            .iter()
+            .map(|(g, w)| format!("{g} {w}"))
+            .collect();
+        let _ = writeln!(s, "Loss weights per slot group (others 1): {}.\n", w.join(", "));
+    }
     dynamics_table(&mut s, d.horizon, &d.groups);
     if !d.groups_labelled.is_empty() {
         s.push_str(

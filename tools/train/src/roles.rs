@@ -8,10 +8,11 @@
 //! - reward: (n(o), a) → the four scaled terms;
 //! - value: n(o) → the four scaled discounted returns.
 
+use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
 use gaitd_weights::obs::{slot, ACTION_DIM, HISTORY, OBS_DIM};
 use gaitd_weights::Network;
@@ -40,6 +41,27 @@ pub fn physical_mask() -> [f32; OBS_DIM] {
         m[r].fill(1.0);
     }
     m
+}
+
+/// The dynamics loss's weight per frame slot: `groups`' weight on each slot of the named
+/// physical group, 1 on the other physical slots, 0 on the grounded ones. A name that is not
+/// a physical group, or a weight that is not finite and > 0, is refused by name.
+pub fn dynamics_loss_weights(groups: &BTreeMap<String, f32>) -> Result<[f32; OBS_DIM]> {
+    let mut w = physical_mask();
+    for (name, &g) in groups {
+        let Some((_, r)) = PHYSICAL.iter().find(|(n, _)| n == name) else {
+            let known: Vec<&str> = PHYSICAL.iter().map(|(n, _)| *n).collect();
+            bail!(
+                "{name:?} is not a physical slot group (they are {})",
+                known.join(", ")
+            );
+        };
+        if !(g.is_finite() && g > 0.0) {
+            bail!("{name}'s weight must be finite and > 0, not {g}");
+        }
+        w[r.clone()].fill(g);
+    }
+    Ok(w)
 }
 
 /// The per-column std of training-input noise on a 30-frame history: `noise` on the slots of
@@ -317,6 +339,13 @@ pub struct GroupError {
 /// the planner's rollouts carry) when the held-out rollouts run the estimator.
 pub const DYNAMICS_OWN_VELOCITY: &str = "base_lin_vel_dynamics";
 
+/// What the dynamics' loss sees: open-loop rollouts of `horizon` steps, each physical slot's
+/// squared error weighted by `weights` ([`dynamics_loss_weights`]).
+pub struct DynamicsLoss {
+    pub horizon: usize,
+    pub weights: [f32; OBS_DIM],
+}
+
 /// Trains the dynamics model. With `estimator`, the held-out rollouts fill each rolled-out
 /// frame's velocity slot as the planner does (`rollout_velocity = "estimator"`): the
 /// estimator on the data's frames up to the start and the rolled-out frames after it; the
@@ -326,13 +355,13 @@ pub const DYNAMICS_OWN_VELOCITY: &str = "base_lin_vel_dynamics";
 pub fn train_dynamics(
     c: &Corpus,
     hidden: &[usize],
-    horizon: usize,
+    loss: &DynamicsLoss,
     opts: &FitOptions,
     ckpt: Option<&Path>,
     estimator: Option<&gaitd_planner::Estimator>,
     init: Option<&Path>,
 ) -> Result<(Network, DynamicsMetrics)> {
-    let h = horizon.max(1);
+    let (h, loss_weights) = (loss.horizon.max(1), &loss.weights);
     let tr = c.samples(&c.train, |_| h);
     let va = c.samples(&c.val, |_| h);
     let mask = physical_mask();
@@ -350,7 +379,10 @@ pub fn train_dynamics(
     let (t_mean, t_std, t_mask) = (row(&c.mean)?, row(&c.std)?, row(&mask)?);
     let (t_dmean, t_dstd) = (row(&dmean)?, row(&dstd)?);
     let inv_mask = (1.0 - &t_mask)?;
-    let n_phys = mask.iter().sum::<f32>() as f64;
+    // The loss weights each physical slot's squared error (0 elsewhere) and divides by their
+    // sum, so that all weights 1 is each physical slot's mean.
+    let t_w = row(loss_weights)?;
+    let n_phys = loss_weights.iter().sum::<f32>() as f64;
     // One rollout step: the model's next frame with the known slots from the data.
     let step = |o: &Tensor, a: &Tensor, truth_next: &Tensor| -> candle_core::Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[o.broadcast_sub(&t_mean)?.broadcast_div(&t_std)?, a.clone()], 1)?;
@@ -370,13 +402,13 @@ pub fn train_dynamics(
                 // One step, in units of each slot's Δ std.
                 let safe = t_dstd.broadcast_add(&inv_mask)?;
                 let target = (&os[1] - &os[0])?.broadcast_sub(&t_dmean)?.broadcast_div(&safe)?;
-                let e = (d - target)?.broadcast_mul(&t_mask)?.sqr()?.sum_all()?;
+                let e = (d - target)?.sqr()?.broadcast_mul(&t_w)?.sum_all()?;
                 loss = (loss + (e / (b * n_phys))?)?;
             }
             let e = (&next - &os[k + 1])?
                 .broadcast_div(&t_std)?
-                .broadcast_mul(&t_mask)?
                 .sqr()?
+                .broadcast_mul(&t_w)?
                 .sum_all()?;
             loss = (loss + (e / (b * n_phys * h as f64))?)?;
             o = next;
@@ -918,6 +950,27 @@ mod tests {
         }
         assert_eq!(physical_mask(), planner);
         assert_eq!(physical_mask().iter().sum::<f32>() as usize, slot::PREDICTED_LEN);
+    }
+
+    #[test]
+    fn a_named_group_weighs_its_slots_and_no_others() {
+        assert_eq!(dynamics_loss_weights(&BTreeMap::new()).unwrap(), physical_mask());
+        let w = dynamics_loss_weights(&[("base_ang_vel".to_string(), 4.0)].into()).unwrap();
+        for (j, (&got, &m)) in w.iter().zip(&physical_mask()).enumerate() {
+            let want = if slot::BASE_ANG_VEL.contains(&j) { 4.0 } else { m };
+            assert_eq!(got, want, "slot {j}");
+        }
+        let e = dynamics_loss_weights(&[("clock".to_string(), 2.0)].into()).unwrap_err();
+        assert!(
+            e.to_string().contains("\"clock\" is not a physical slot group"),
+            "{e}"
+        );
+        let e = dynamics_loss_weights(&[("joint_pos".to_string(), f32::NAN)].into()).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("joint_pos's weight must be finite and > 0"),
+            "{e}"
+        );
     }
 
     #[test]
