@@ -314,44 +314,54 @@ fn a_smoke_training_run_exports_weights_the_daemon_runs() {
         std::fs::read_to_string(kept.join("report/metrics.md")).unwrap(),
         report
     );
-    // The same fit started from the kept refit's model checkpoints trains on from there: its
-    // first epoch's training loss is below the fresh nets' (the held-out loss of a net that
-    // overfits these few episodes may not be).
-    let warm = dir.path("warm");
-    let warm_s = warm.display().to_string();
-    Proc::spawn(
-        "gaitd-train",
-        &[
-            "refit",
-            "--run",
-            &out_s,
-            "--out",
-            &warm_s,
-            "--preset",
-            "smoke",
-            "--policy-of",
-            &more_w,
-            "--models-from",
-            &kept_s,
-        ],
-    )
-    .wait(Duration::from_secs(300))
-    .assert_success();
-    let wm: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(warm.join("report/metrics.json")).unwrap()).unwrap();
-    assert_eq!(wm["models_from"], kept_s.as_str());
-    for role in ["dynamics", "reward", "value"] {
-        let first = |m: &serde_json::Value| m[role]["curve"]["train"][0].as_f64().unwrap();
+    // The same fit started from the kept refit's model checkpoints trains on from there, and
+    // so does one from its weights directory (its exported nets, no run checkpoints, as models
+    // kept from a run whose data is gone would be): each first epoch's training loss is below
+    // the fresh nets' (the held-out loss of a net that overfits these few episodes may not
+    // be), and the start's held-out loss is scored, to be kept if no epoch beats it.
+    let warm_refit = |name: &str, from: &str| {
+        let warm = dir.path(name);
+        Proc::spawn(
+            "gaitd-train",
+            &[
+                "refit",
+                "--run",
+                &out_s,
+                "--out",
+                &warm.display().to_string(),
+                "--preset",
+                "smoke",
+                "--policy-of",
+                &more_w,
+                "--models-from",
+                from,
+            ],
+        )
+        .wait(Duration::from_secs(300))
+        .assert_success();
+        let wm: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(warm.join("report/metrics.json")).unwrap())
+                .unwrap();
+        assert_eq!(wm["models_from"], from);
+        for role in ["dynamics", "reward", "value"] {
+            let first = |m: &serde_json::Value| m[role]["curve"]["train"][0].as_f64().unwrap();
+            assert!(
+                first(&wm) < first(&km),
+                "{name} {role}: {} against fresh {}",
+                first(&wm),
+                first(&km)
+            );
+            assert!(wm[role]["curve"]["start_val"].as_f64().is_some(), "{name} {role}");
+        }
+        let md = std::fs::read_to_string(warm.join("report/metrics.md")).unwrap();
         assert!(
-            first(&wm) < first(&km),
-            "{role}: {} against fresh {}",
-            first(&wm),
-            first(&km)
+            md.contains("(`--models-from`: a run's checkpoints or a weights directory's nets)")
+                && md.contains("Held-out loss of the start: dynamics "),
+            "{md}"
         );
-    }
-    assert!(std::fs::read_to_string(warm.join("report/metrics.md"))
-        .unwrap()
-        .contains("(`--models-from`)"));
+    };
+    warm_refit("warm", &kept_s);
+    warm_refit("warm-weights", &kept.join("weights").display().to_string());
     let no_run = dir.path("no-run").display().to_string();
     let bad = Proc::spawn("gaitd-train", &["report", "--run", &no_run]).wait(Duration::from_secs(60));
     assert_eq!(bad.status.and_then(|s| s.code()), Some(1), "{}", bad.stderr);

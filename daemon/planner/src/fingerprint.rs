@@ -227,14 +227,14 @@ fn fingerprint_of_random_weights() {
 #[test]
 fn fingerprint_of_trained_weights() {
     let want = [
-        0x087f2671b76b679e,
-        0x087f2671b76b679e,
-        0x6f2b0135a9dd2b58,
-        0x6f2b0135a9dd2b58,
-        0x754425bb03682afd,
-        0x55bbf05cfc538ae2,
-        0xde5ecea51c60f91c,
-        0x11f34671e3826b37,
+        0x0752c09f5a8ad7b3,
+        0x0752c09f5a8ad7b3,
+        0x8e55a62a0fa5fed2,
+        0x8e55a62a0fa5fed2,
+        0x2ff245d60fc810d8,
+        0xe8288a496f01c598,
+        0x4f569ed349e03bbf,
+        0x980a72d109e376f7,
     ];
     check("trained", &fingerprint(&trained()), &want);
 }

@@ -100,7 +100,7 @@ pub fn manifest(p: &Preset, c: &Corpus, m: &Metrics) -> gaitd_weights::Manifest 
                 .unwrap_or_default(),
             m.models_from
                 .as_ref()
-                .map(|r| format!("; dynamics, reward and value trained on from the checkpoints of run {r}"))
+                .map(|r| format!("; dynamics, reward and value trained on from {r} (a run's checkpoints or a weights directory's nets)"))
                 .unwrap_or_default()
         )),
         metrics,

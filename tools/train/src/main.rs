@@ -69,9 +69,11 @@ enum Cmd {
         /// model data collected with that policy (no --rounds; no final policy fit).
         #[arg(long)]
         policy_of: Option<PathBuf>,
-        /// Start the dynamics, reward and value from this run's checkpoints
-        /// (checkpoints/{dynamics,reward,value}.safetensors, the same hidden sizes) instead of
-        /// fresh nets: they train on, with the preset's epochs, on this refit's data.
+        /// Start the dynamics, reward and value from a run's checkpoints
+        /// (checkpoints/{dynamics,reward,value}.safetensors) or from a weights directory's nets
+        /// (the same hidden sizes; its normalisation must be that of the weights framing the
+        /// data, as with --policy-of the same directory) instead of fresh nets: they train on,
+        /// with the preset's epochs, on this refit's data.
         #[arg(long)]
         models_from: Option<PathBuf>,
     },

@@ -101,6 +101,9 @@ pub struct FitOptions {
     pub weight_decay: f64,
     /// No epoch starts after this (a run's deadline); the first always runs.
     pub stop_at: Option<Instant>,
+    /// The net starts trained (a fit trained on from other parameters): its held-out loss
+    /// before the first epoch is scored too, and it is kept if no epoch beats it.
+    pub keep_start: bool,
 }
 
 impl FitOptions {
@@ -117,6 +120,7 @@ impl FitOptions {
             samples_per_epoch: 150_000,
             weight_decay: 0.0,
             stop_at: None,
+            keep_start: false,
         }
     }
 }
@@ -138,6 +142,10 @@ pub struct Curve {
     /// The fit ended at `FitOptions::stop_at`, before its epochs or its patience ran out.
     #[serde(default)]
     pub stopped_at_deadline: bool,
+    /// With `FitOptions::keep_start`: the held-out loss of the parameters it started from
+    /// (`best_epoch` 0 if no epoch beat it, and those parameters are the fit's).
+    #[serde(default)]
+    pub start_val: Option<f64>,
 }
 
 fn snapshot(vars: &VarMap) -> Result<Vec<(String, Tensor)>> {
@@ -200,6 +208,23 @@ pub fn fit(
         opts.samples_per_epoch.min(train)
     };
     let batches = per_epoch.div_ceil(opts.batch.max(1));
+    let val_idx: Vec<usize> = (0..val).collect();
+    let held_out =
+        |loss: &mut dyn FnMut(&[usize], bool) -> candle_core::Result<Tensor>| -> Result<Option<f64>> {
+            let (mut vs, mut vn) = (0.0, 0usize);
+            for b in val_idx.chunks(opts.batch.max(1) * 4) {
+                vs += loss(b, true)?.to_scalar::<f32>()? as f64 * b.len() as f64;
+                vn += b.len();
+            }
+            Ok((vn > 0).then(|| vs / vn as f64))
+        };
+    if opts.keep_start {
+        if let Some(v) = held_out(&mut loss)? {
+            curve.start_val = Some(v);
+            curve.best_val = v;
+            eprintln!("{label}: the start's held-out loss {v:.5}");
+        }
+    }
     let mut since_best = 0;
     for epoch in 0..opts.max_epochs {
         let start = Instant::now();
@@ -226,13 +251,7 @@ pub fn fit(
         }
         bar.finish_and_clear();
         let train_loss = sum / n.max(1) as f64;
-        let val_idx: Vec<usize> = (0..val).collect();
-        let (mut vs, mut vn) = (0.0, 0usize);
-        for b in val_idx.chunks(opts.batch.max(1) * 4) {
-            vs += loss(b, true)?.to_scalar::<f32>()? as f64 * b.len() as f64;
-            vn += b.len();
-        }
-        let val_loss = if vn > 0 { vs / vn as f64 } else { train_loss };
+        let val_loss = held_out(&mut loss)?.unwrap_or(train_loss);
         curve.train.push(train_loss);
         curve.val.push(val_loss);
         curve.epoch_s.push(start.elapsed().as_secs_f64());
@@ -325,6 +344,37 @@ pub fn new_net(sizes: &[usize]) -> Result<(VarMap, Mlp)> {
     let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
     let net = Mlp::new(vb, sizes)?;
     Ok((vars, net))
+}
+
+/// An exported network (its output folded into raw units, as [`Mlp::export`] writes it) with
+/// each output `k` first multiplied by `rescale[k]`, then put back into the standardised units
+/// of target statistics `mean`, `std`: the net to train on from. An output with `std` 0 (one
+/// the fit gives no loss) gets zero weights and bias.
+pub fn unfold(net: &Network, mean: &[f32], std: &[f32], rescale: &[f32]) -> Result<Network> {
+    let k = net.outputs();
+    anyhow::ensure!(
+        mean.len() == k && std.len() == k && rescale.len() == k,
+        "network {}: {k} outputs, statistics for {}, {} and {}",
+        net.name,
+        mean.len(),
+        std.len(),
+        rescale.len()
+    );
+    let mut out = net.clone();
+    if let Some(l) = out.layers.last_mut() {
+        for o in 0..l.outputs {
+            let (m, s, r) = (mean[o], std[o], rescale[o]);
+            let row = &mut l.weight[o * l.inputs..(o + 1) * l.inputs];
+            if s > 0.0 {
+                row.iter_mut().for_each(|v| *v = *v * r / s);
+                l.bias[o] = (l.bias[o] * r - m) / s;
+            } else {
+                row.fill(0.0);
+                l.bias[o] = 0.0;
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// A stored network as a candle module computing the same function (ELU hidden layers, an
@@ -478,6 +528,7 @@ mod tests {
             samples_per_epoch: 0,
             weight_decay: 0.0,
             stop_at: None,
+            keep_start: false,
         };
         // Every 8th point is held out.
         let (held, fitted): (Vec<f32>, Vec<f32>) = {
@@ -508,6 +559,56 @@ mod tests {
         assert!(curve.best_val < 1e-2, "{curve:?}");
         assert!(curve.val[0] > curve.best_val);
         assert!(!curve.stopped_at_deadline);
+        assert_eq!(curve.start_val, None);
+
+        // Trained on with `keep_start`, epochs that only make the held-out loss worse (their
+        // training targets are another line) leave the net as it started.
+        let score = |x: &[f32]| -> f64 {
+            let n = x.len();
+            let y: Vec<f32> = x.iter().map(|v| 3.0 * v - 0.5).collect();
+            let p = net.forward(&tensor(x.to_vec(), n, 1).unwrap()).unwrap();
+            (p - tensor(y, n, 1).unwrap())
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap() as f64
+        };
+        let before = score(&held);
+        let on = FitOptions {
+            max_epochs: 3,
+            keep_start: true,
+            ..opts
+        };
+        let curve = fit(
+            "line on",
+            &vars,
+            fitted.len(),
+            held.len(),
+            &on,
+            None,
+            |idx, val| {
+                let src = if val { &held } else { &fitted };
+                let x: Vec<f32> = idx.iter().map(|&i| src[i]).collect();
+                let y: Vec<f32> = x
+                    .iter()
+                    .map(|v| if val { 3.0 * v - 0.5 } else { 5.0 - 3.0 * v })
+                    .collect();
+                let n = x.len();
+                let p = net.forward(&tensor(x, n, 1)?)?;
+                (p - tensor(y, n, 1)?)?.sqr()?.mean_all()
+            },
+        )
+        .unwrap();
+        assert_eq!(curve.best_epoch, 0, "{curve:?}");
+        let start = curve.start_val.unwrap();
+        assert!(
+            (start - before).abs() < 1e-6 && curve.val.iter().all(|v| *v > start),
+            "{curve:?}"
+        );
+        assert_eq!(score(&held), before);
 
         // Past its deadline a fit runs one epoch and says why it stopped.
         let late = FitOptions {

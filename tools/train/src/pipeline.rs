@@ -78,6 +78,10 @@ pub struct Preset {
     #[serde(default)]
     pub model_data_s: f64,
     pub model_epochs: usize,
+    /// The planner's models' learning rate (AdamW, halved every half of `model_epochs`); lower
+    /// for models trained on from others (`refit --models-from`). 1e-3 in a file without it.
+    #[serde(default = "default_model_lr")]
+    pub model_lr: f64,
     /// Weights of the dynamics' loss per physical slot group (`roles::PHYSICAL`'s names; a
     /// group not named weighs 1): a group the planner's rollouts need more can count more
     /// than its share of slots gives it.
@@ -96,6 +100,10 @@ pub struct Preset {
     pub check_gaits: usize,
     pub check_random: usize,
     pub check_window_s: f64,
+}
+
+fn default_model_lr() -> f64 {
+    1e-3
 }
 
 impl Preset {
@@ -155,6 +163,9 @@ impl Preset {
         if !(self.model_data_s.is_finite() && self.model_data_s >= 0.0) {
             bail!("preset field model_data_s must be >= 0");
         }
+        if !(self.model_lr.is_finite() && self.model_lr > 0.0 && self.model_lr <= 1.0) {
+            bail!("preset field model_lr must be in (0, 1]");
+        }
         roles::dynamics_loss_weights(&self.dynamics_group_weights)
             .context("preset field dynamics_group_weights")?;
         Ok(())
@@ -211,6 +222,7 @@ impl Preset {
             // 40 take every 6-step error down 10-17 % more (results/experiments/planner-models/)
             // but 15 min more than the hour leaves on the slower machine.
             model_epochs: 16,
+            model_lr: default_model_lr(),
             dynamics_group_weights: BTreeMap::new(),
             batch: 512,
             samples_per_epoch: 150_000,
@@ -414,6 +426,7 @@ fn fit_opts(p: &Preset, epochs: usize, lr: f64, seed: u64) -> FitOptions {
         samples_per_epoch: p.samples_per_epoch,
         weight_decay: 0.0,
         stop_at: None,
+        keep_start: false,
     }
 }
 
@@ -892,17 +905,21 @@ fn finish(
     let fall_reward = worst(&raw, &scales);
     let horizon_cut = (0.01f32.ln() / p.gamma.ln()).ceil() as usize;
     let ret = targets::returns(&corpus.episodes, &scales, p.gamma, &fall_reward, horizon_cut);
-    let opts = fit_opts(p, p.model_epochs, 1e-3, p.seed + 100);
+    let opts = fit_opts(p, p.model_epochs, p.model_lr, p.seed + 100);
     let ends = deadline.map(|d| model_fit_ends(Instant::now(), seconds_left(d)));
+    // Models trained on from others keep where they started if no epoch beats it.
     let until = |i: usize| FitOptions {
         stop_at: ends.map(|e| e[i]),
+        keep_start: so_far.models_from.is_some(),
         ..opts
     };
     let init = |role: &str| {
         so_far
             .models_from
             .as_deref()
-            .map(|d| roles::model_checkpoint(d, role))
+            .map(|d| roles::model_start(d, role, &scales))
+            .transpose()
+            .context("--models-from")
     };
     let (reward, rm) = roles::train_reward(
         corpus,
@@ -910,7 +927,7 @@ fn finish(
         &p.hidden,
         &until(0),
         Some(&ck("reward")),
-        init("reward").as_deref(),
+        init("reward")?.as_ref(),
     )?;
     clock.lap("reward");
     let (value, vm) = roles::train_value(
@@ -919,7 +936,7 @@ fn finish(
         &p.hidden,
         &until(1),
         Some(&ck("value")),
-        init("value").as_deref(),
+        init("value")?.as_ref(),
     )?;
     clock.lap("value");
     // Scored as the planner rolls out: the estimator fills the rolled-out velocity.
@@ -934,7 +951,7 @@ fn finish(
         &until(2),
         Some(&ck("dynamics")),
         Some(&estimator),
-        init("dynamics").as_deref(),
+        init("dynamics")?.as_ref(),
     )?;
     clock.lap("dynamics");
     if let Some(d) = so_far.deadline.as_mut().filter(|_| deadline.is_some()) {
@@ -988,6 +1005,38 @@ fn finish(
     Ok(metrics)
 }
 
+/// `--models-from` a weights directory: its models read observations in its normalisation and
+/// its value discounts with its γ, so they can start this refit's models only where both are
+/// those of the weights `frames_dir` that frame this refit's data.
+fn models_read_these_frames(
+    models: &Path,
+    frames_dir: &Path,
+    frames: &gaitd_weights::Manifest,
+    gamma: f32,
+) -> Result<()> {
+    if !models.join("manifest.toml").exists() {
+        return Ok(());
+    }
+    let m = gaitd_weights::load(models)
+        .map_err(|e| anyhow::anyhow!("--models-from {}: {e}", models.display()))?;
+    if m.manifest.normalisation != frames.normalisation {
+        bail!(
+            "--models-from {}: its observation normalisation is not that of {}, which frames this refit's data: its models would read other units (give --policy-of the same weights)",
+            models.display(),
+            frames_dir.display()
+        );
+    }
+    if m.manifest.reward.gamma != gamma {
+        bail!(
+            "--models-from {}: its value was trained with γ {}, this refit's preset has {}",
+            models.display(),
+            m.manifest.reward.gamma,
+            gamma
+        );
+    }
+    Ok(())
+}
+
 /// `gaitd-train refit`: the stages after the DAgger rounds (the policy's final fit, the
 /// model data if the run has none, the planner's models, export, report) again, with preset `p`, on the data and the networks of
 /// the finished run in `run`, into a new directory `out` (written whole or not at all). The
@@ -1012,7 +1061,7 @@ pub fn refit(
         bail!("--policy-of keeps that policy: it takes no --rounds ({more_rounds} given)");
     }
     if let Some(d) = models_from {
-        roles::check_model_checkpoints(d, &p.hidden).context("--models-from")?;
+        roles::check_model_starts(d, &p.hidden).context("--models-from")?;
     }
     // Nor a final fit of it.
     let kept_p;
@@ -1042,6 +1091,9 @@ pub fn refit(
         weights: d.display().to_string(),
         training: weights.manifest.training.clone(),
     });
+    if let Some(d) = models_from {
+        models_read_these_frames(d, &dir, &weights.manifest, p.gamma)?;
+    }
     let corpus = run_corpus(run, &old, &weights)?;
     let partial = out.with_extension("partial");
     if partial.exists() {
@@ -1282,6 +1334,30 @@ mod tests {
     }
 
     #[test]
+    fn models_from_weights_must_read_the_frames_of_this_refit() {
+        let root = std::env::temp_dir().join(format!("gaitd-train-models-from-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let d = gaitd_weights::random(7, &[16, 8]).unwrap();
+        let models = root.join("models");
+        gaitd_weights::write(&models, &d.manifest, &d.networks()).unwrap();
+        let frames = Path::new("FRAMES");
+        models_read_these_frames(&models, frames, &d.manifest, d.manifest.reward.gamma).unwrap();
+        let mut other = d.manifest.clone();
+        other.normalisation.obs_std[3] *= 2.0;
+        let e = models_read_these_frames(&models, frames, &other, d.manifest.reward.gamma)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("normalisation") && e.contains("FRAMES"), "{e}");
+        let e = models_read_these_frames(&models, frames, &d.manifest, 0.95)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("γ") && e.contains("0.95"), "{e}");
+        // A run's directory (checkpoints, no manifest) is not checked here.
+        models_read_these_frames(&root, frames, &other, 0.95).unwrap();
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
     fn a_preset_file_round_trips_and_bad_fields_are_named() {
         let dir = std::env::temp_dir().join(format!("gaitd-train-preset-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -1293,6 +1369,16 @@ mod tests {
             serde_json::to_value(&back).unwrap(),
             serde_json::to_value(&full).unwrap()
         );
+        // A file from before the models' learning rate was a field trains them as then.
+        let text = toml::to_string(&full).unwrap();
+        assert!(text.contains("model_lr = "));
+        let older: String = text
+            .lines()
+            .filter(|l| !l.starts_with("model_lr"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        std::fs::write(&file, older).unwrap();
+        assert_eq!(Preset::load(file.to_str().unwrap()).unwrap().model_lr, 1e-3);
         // A file with group weights reads back with them.
         let weighted = Preset {
             dynamics_group_weights: [("base_ang_vel".to_string(), 4.0)].into(),
@@ -1322,6 +1408,13 @@ mod tests {
                     ..full.clone()
                 },
                 "model_data_s must be >= 0",
+            ),
+            (
+                Preset {
+                    model_lr: 0.0,
+                    ..full.clone()
+                },
+                "model_lr must be in (0, 1]",
             ),
             (
                 Preset {

@@ -67,8 +67,28 @@ pub fn markdown(m: &Metrics) -> String {
     if let Some(from) = &m.models_from {
         let _ = writeln!(
             s,
-            "The dynamics, reward and value trained on from the checkpoints of run `{from}` (`--models-from`), not from fresh nets: their curves below start where that fit left them.\n"
+            "The dynamics, reward and value trained on from `{from}` (`--models-from`: a run's checkpoints or a weights directory's nets), not from fresh nets: their curves below start where those left them.\n"
         );
+        // Where the start was scored (`keep_start`), whether any epoch beat it.
+        let kept: Vec<String> = [
+            ("dynamics", &m.dynamics.curve),
+            ("reward", &m.reward.curve),
+            ("value", &m.value.curve),
+        ]
+        .iter()
+        .filter_map(|(n, c)| {
+            c.start_val.map(|v| {
+                if c.best_epoch == 0 {
+                    format!("{n} {v:.4}, no epoch better: the start kept")
+                } else {
+                    format!("{n} {v:.4}, best {:.4} at epoch {}", c.best_val, c.best_epoch)
+                }
+            })
+        })
+        .collect();
+        if !kept.is_empty() {
+            let _ = writeln!(s, "Held-out loss of the start: {}.\n", kept.join("; "));
+        }
     }
     if let Some(d) = &m.deadline {
         let _ = writeln!(

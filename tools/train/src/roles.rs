@@ -359,7 +359,7 @@ pub fn train_dynamics(
     opts: &FitOptions,
     ckpt: Option<&Path>,
     estimator: Option<&gaitd_planner::Estimator>,
-    init: Option<&Path>,
+    init: Option<&ModelStart>,
 ) -> Result<(Network, DynamicsMetrics)> {
     let (h, loss_weights) = (loss.horizon.max(1), &loss.weights);
     let tr = c.samples(&c.train, |_| h);
@@ -374,7 +374,12 @@ pub fn train_dynamics(
     let (dmean, dstd) = crate::targets::moments(deltas, 1e-6);
     let dmean: [f32; OBS_DIM] = std::array::from_fn(|j| dmean[j] * mask[j]);
     let dstd: [f32; OBS_DIM] = std::array::from_fn(|j| if mask[j] > 0.0 { dstd[j] } else { 0.0 });
-    let (vars, net) = start_net("dynamics", &hidden_sizes(IN, hidden, OBS_DIM), init)?;
+    let (vars, net) = start_net(
+        "dynamics",
+        &hidden_sizes(IN, hidden, OBS_DIM),
+        init,
+        (&dmean, &dstd),
+    )?;
     let row = |v: &[f32]| tensor(v.to_vec(), 1, OBS_DIM);
     let (t_mean, t_std, t_mask) = (row(&c.mean)?, row(&c.std)?, row(&mask)?);
     let (t_dmean, t_dstd) = (row(&dmean)?, row(&dstd)?);
@@ -637,11 +642,11 @@ fn regress<const K: usize>(
     hidden: &[usize],
     opts: &FitOptions,
     ckpt: Option<&Path>,
-    init: Option<&Path>,
+    init: Option<&ModelStart>,
 ) -> Result<(Network, TermMetrics)> {
     let (tr, _) = samples;
     let stats = crate::targets::moments(tr.iter().map(|&(e, t)| target(e, t)), 1e-9);
-    let net = start_net(label, &hidden_sizes(cols, hidden, K), init)?;
+    let net = start_net(label, &hidden_sizes(cols, hidden, K), init, (&stats.0, &stats.1))?;
     regress_on(label, &net, stats, samples, cols, input, target, None, opts, ckpt)
 }
 
@@ -748,16 +753,8 @@ impl EstimatorNet {
             net.layers.len(),
             net.outputs()
         );
-        let mut unfolded = net.clone();
         let (mean, std) = stats;
-        if let Some(l) = unfolded.layers.last_mut() {
-            for k in 0..l.outputs {
-                l.weight[k * l.inputs..(k + 1) * l.inputs]
-                    .iter_mut()
-                    .for_each(|v| *v /= std[k]);
-                l.bias[k] = (l.bias[k] - mean[k]) / std[k];
-            }
-        }
+        let unfolded = crate::mlp::unfold(net, &mean, &std, &[1.0; 3])?;
         Ok(EstimatorNet {
             net: crate::mlp::from_network(&unfolded)?,
             stats: Some(stats),
@@ -858,27 +855,80 @@ pub fn model_checkpoint(dir: &Path, role: &str) -> std::path::PathBuf {
     dir.join("checkpoints").join(format!("{role}.safetensors"))
 }
 
-/// Every model checkpoint of `dir` loads into the nets of `hidden` (checked before a refit
-/// spends its time on data).
-pub fn check_model_checkpoints(dir: &Path, hidden: &[usize]) -> Result<()> {
+/// Where a planner model's fit starts, other than fresh parameters.
+#[derive(Clone, Debug)]
+pub enum ModelStart {
+    /// A run's checkpoint: the net in the standardised units of that run's fit.
+    Checkpoint(std::path::PathBuf),
+    /// A weights directory's net (raw units): unfolded with this fit's target statistics after
+    /// each output is multiplied by `rescale` (the weights' reward scale over this fit's, for
+    /// the reward and the value; ones for the dynamics), so the fit starts from its function.
+    Exported { net: Network, rescale: Vec<f32> },
+}
+
+/// How `refit --models-from DIR` starts `role`: a weights directory (it has `manifest.toml`)
+/// gives its exported net, with `scales` (this fit's reward scales) against its own; a run
+/// gives its checkpoint.
+pub fn model_start(dir: &Path, role: &str, scales: &[f32; crate::targets::TERMS]) -> Result<ModelStart> {
+    if !dir.join("manifest.toml").exists() {
+        return Ok(ModelStart::Checkpoint(model_checkpoint(dir, role)));
+    }
+    let d = gaitd_weights::load(dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+    let (net, rescale) = match role {
+        "dynamics" => (d.dynamics, vec![1.0; OBS_DIM]),
+        "reward" | "value" => {
+            let old = &d.manifest.reward.scales;
+            anyhow::ensure!(
+                old.len() == scales.len(),
+                "{}: {} reward scales, this fit has {}",
+                dir.display(),
+                old.len(),
+                scales.len()
+            );
+            let net = if role == "reward" { d.reward } else { d.value };
+            (net, old.iter().zip(scales).map(|(o, n)| o / n).collect())
+        }
+        _ => bail!("{role} is not one of the planner's models"),
+    };
+    Ok(ModelStart::Exported { net, rescale })
+}
+
+/// Every model `refit --models-from DIR` would start from loads into the nets of `hidden`
+/// (checked before a refit spends its time on data).
+pub fn check_model_starts(dir: &Path, hidden: &[usize]) -> Result<()> {
     for (role, sizes) in model_nets(hidden) {
-        start_net(role, &sizes, Some(&model_checkpoint(dir, role)))?;
+        let start = model_start(dir, role, &[1.0; crate::targets::TERMS])?;
+        let k = sizes[sizes.len() - 1];
+        start_net(role, &sizes, Some(&start), (&vec![0.0; k], &vec![1.0; k]))?;
     }
     Ok(())
 }
 
-/// A fresh net, or one with the parameters of the checkpoint `init` to train on from.
+/// A fresh net, or one started from `init`; `stats` (mean, std of the fit's targets) unfold
+/// an exported start.
 fn start_net(
     role: &str,
     sizes: &[usize],
-    init: Option<&Path>,
+    init: Option<&ModelStart>,
+    stats: (&[f32], &[f32]),
 ) -> Result<(candle_nn::VarMap, crate::mlp::Mlp)> {
-    let (mut vars, net) = new_net(sizes)?;
-    if let Some(p) = init {
-        vars.load(p)
-            .with_context(|| format!("{role} from {} (layer sizes {sizes:?})", p.display()))?;
+    match init {
+        None => new_net(sizes),
+        Some(ModelStart::Checkpoint(p)) => {
+            let (mut vars, net) = new_net(sizes)?;
+            vars.load(p)
+                .with_context(|| format!("{role} from {} (layer sizes {sizes:?})", p.display()))?;
+            Ok((vars, net))
+        }
+        Some(ModelStart::Exported { net, rescale }) => {
+            let have = net.spec().sizes;
+            anyhow::ensure!(
+                have == sizes,
+                "{role}: the weights' net has layer sizes {have:?}, this fit's {sizes:?}"
+            );
+            crate::mlp::from_network(&crate::mlp::unfold(net, stats.0, stats.1, rescale)?)
+        }
     }
-    Ok((vars, net))
 }
 
 pub fn train_reward(
@@ -887,7 +937,7 @@ pub fn train_reward(
     hidden: &[usize],
     opts: &FitOptions,
     ckpt: Option<&Path>,
-    init: Option<&Path>,
+    init: Option<&ModelStart>,
 ) -> Result<(Network, TermMetrics)> {
     let tr = c.samples(&c.train, |_| 1);
     let va = c.samples(&c.val, |_| 1);
@@ -915,7 +965,7 @@ pub fn train_value(
     hidden: &[usize],
     opts: &FitOptions,
     ckpt: Option<&Path>,
-    init: Option<&Path>,
+    init: Option<&ModelStart>,
 ) -> Result<(Network, TermMetrics)> {
     let pick = |eps: &[usize]| -> Vec<(usize, usize)> {
         eps.iter()
@@ -1013,12 +1063,15 @@ mod tests {
             vars.save(model_checkpoint(&dir, role)).unwrap();
             saved.push((role, sizes, net));
         }
-        check_model_checkpoints(&dir, &hidden).unwrap();
+        check_model_starts(&dir, &hidden).unwrap();
         // Started from the checkpoint, a net computes the saved one's function, not a fresh one's.
         for (role, sizes, net) in &saved {
             let x = Tensor::ones((2, sizes[0]), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
-            let (_, started) = start_net(role, sizes, Some(&model_checkpoint(&dir, role))).unwrap();
-            let (_, fresh) = start_net(role, sizes, None).unwrap();
+            let start = model_start(&dir, role, &[1.0; crate::targets::TERMS]).unwrap();
+            assert!(matches!(start, ModelStart::Checkpoint(_)), "{role}");
+            let k = vec![0.0; sizes[sizes.len() - 1]];
+            let (_, started) = start_net(role, sizes, Some(&start), (&k, &k)).unwrap();
+            let (_, fresh) = start_net(role, sizes, None, (&k, &k)).unwrap();
             let diff = |a: &crate::mlp::Mlp| {
                 let d = (net.forward(&x).unwrap() - a.forward(&x).unwrap()).unwrap();
                 d.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
@@ -1026,14 +1079,72 @@ mod tests {
             assert_eq!(diff(&started), 0.0, "{role}");
             assert!(diff(&fresh) > 0.0, "{role}");
         }
-        let e = format!("{:#}", check_model_checkpoints(&dir, &[32, 8]).unwrap_err());
+        let e = format!("{:#}", check_model_starts(&dir, &[32, 8]).unwrap_err());
         assert!(
             e.contains("reward from") && e.contains("reward.safetensors"),
             "{e}"
         );
         std::fs::remove_file(model_checkpoint(&dir, "value")).unwrap();
-        let e = format!("{:#}", check_model_checkpoints(&dir, &hidden).unwrap_err());
+        let e = format!("{:#}", check_model_starts(&dir, &hidden).unwrap_err());
         assert!(e.contains("value from") && e.contains("value.safetensors"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_weights_directory_starts_the_models_as_the_functions_it_stores() {
+        let dir = std::env::temp_dir().join(format!("gaitd-train-model-weights-{}", std::process::id()));
+        let hidden = [16, 8];
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut d = gaitd_weights::random(5, &hidden).unwrap();
+        let old_scales = [0.5f32, 130.0, 2.0, 5.0];
+        d.manifest.reward.scales = old_scales.to_vec();
+        gaitd_weights::write(&dir, &d.manifest, &d.networks()).unwrap();
+        check_model_starts(&dir, &hidden).unwrap();
+        let new_scales = [0.6f32, 120.0, 2.5, 4.0];
+        for (role, sizes) in model_nets(&hidden) {
+            let k = sizes[sizes.len() - 1];
+            // This fit's target statistics; the dynamics' second output carries no loss (std 0).
+            let mean: Vec<f32> = (0..k).map(|o| 0.1 * o as f32 - 0.2).collect();
+            let std: Vec<f32> = (0..k)
+                .map(|o| {
+                    if role == "dynamics" && o == 1 {
+                        0.0
+                    } else {
+                        0.5 + 0.25 * o as f32
+                    }
+                })
+                .collect();
+            let start = model_start(&dir, role, &new_scales).unwrap();
+            let (_, net) = start_net(role, &sizes, Some(&start), (&mean, &std)).unwrap();
+            let stored = match role {
+                "dynamics" => &d.dynamics,
+                "reward" => &d.reward,
+                _ => &d.value,
+            };
+            let x: Vec<f32> = (0..sizes[0]).map(|i| ((i * 7) % 11) as f32 * 0.1 - 0.5).collect();
+            let want = stored.forward_reference(&x);
+            let got: Vec<f32> = net
+                .forward(&Tensor::from_vec(x, (1, sizes[0]), &candle_core::Device::Cpu).unwrap())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            for o in 0..k {
+                let raw = got[o] * std[o] + mean[o];
+                let expect = match role {
+                    "dynamics" if o == 1 => mean[o],
+                    "dynamics" => want[o],
+                    _ => want[o] * old_scales[o] / new_scales[o],
+                };
+                assert!(
+                    (raw - expect).abs() < 1e-4 * (1.0 + expect.abs()),
+                    "{role} output {o}: {raw} vs {expect}"
+                );
+            }
+        }
+        let e = format!("{:#}", check_model_starts(&dir, &[32, 8]).unwrap_err());
+        assert!(e.contains("reward") && e.contains("layer sizes"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
