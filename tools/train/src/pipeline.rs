@@ -824,8 +824,8 @@ struct SoFar {
     rounds_added: usize,
     deadline: Option<DeadlineStop>,
     policy_of: Option<PolicyOf>,
-    /// `refit --models-from`: the run whose model checkpoints the models start from.
-    models_from: Option<std::path::PathBuf>,
+    /// `refit --models-from`: what the models start from.
+    models_from: Option<roles::ModelsFrom>,
 }
 
 /// The stages after the DAgger rounds, shared by `run` and `refit`: the policy's final fit on
@@ -916,8 +916,8 @@ fn finish(
     let init = |role: &str| {
         so_far
             .models_from
-            .as_deref()
-            .map(|d| roles::model_start(d, role, &scales))
+            .as_ref()
+            .map(|m| m.start(role, &scales))
             .transpose()
             .context("--models-from")
     };
@@ -987,7 +987,7 @@ fn finish(
         rounds_added: so_far.rounds_added,
         deadline: so_far.deadline,
         policy_of: so_far.policy_of,
-        models_from: so_far.models_from.map(|d| d.display().to_string()),
+        models_from: so_far.models_from.map(|m| m.dir().display().to_string()),
     };
     let weights = out.join("weights");
     crate::export::write(
@@ -1009,16 +1009,14 @@ fn finish(
 /// its value discounts with its γ, so they can start this refit's models only where both are
 /// those of the weights `frames_dir` that frame this refit's data.
 fn models_read_these_frames(
-    models: &Path,
+    from: &roles::ModelsFrom,
     frames_dir: &Path,
     frames: &gaitd_weights::Manifest,
     gamma: f32,
 ) -> Result<()> {
-    if !models.join("manifest.toml").exists() {
+    let roles::ModelsFrom::Weights(models, m) = from else {
         return Ok(());
-    }
-    let m = gaitd_weights::load(models)
-        .map_err(|e| anyhow::anyhow!("--models-from {}: {e}", models.display()))?;
+    };
     if m.manifest.normalisation != frames.normalisation {
         bail!(
             "--models-from {}: its observation normalisation is not that of {}, which frames this refit's data: its models would read other units (give --policy-of the same weights)",
@@ -1060,8 +1058,12 @@ pub fn refit(
     if policy_of.is_some() && more_rounds > 0 {
         bail!("--policy-of keeps that policy: it takes no --rounds ({more_rounds} given)");
     }
-    if let Some(d) = models_from {
-        roles::check_model_starts(d, &p.hidden).context("--models-from")?;
+    let models_from = models_from
+        .map(roles::ModelsFrom::open)
+        .transpose()
+        .context("--models-from")?;
+    if let Some(m) = &models_from {
+        m.check(&p.hidden).context("--models-from")?;
     }
     // Nor a final fit of it.
     let kept_p;
@@ -1091,8 +1093,8 @@ pub fn refit(
         weights: d.display().to_string(),
         training: weights.manifest.training.clone(),
     });
-    if let Some(d) = models_from {
-        models_read_these_frames(d, &dir, &weights.manifest, p.gamma)?;
+    if let Some(m) = &models_from {
+        models_read_these_frames(m, &dir, &weights.manifest, p.gamma)?;
     }
     let corpus = run_corpus(run, &old, &weights)?;
     let partial = out.with_extension("partial");
@@ -1162,7 +1164,7 @@ pub fn refit(
             old.estimator
         },
         policy_of: kept,
-        models_from: models_from.map(Path::to_path_buf),
+        models_from,
         stages: old.stages,
         seconds: old.total_s,
         // A refit of a refit names the whole chain.
@@ -1341,6 +1343,7 @@ mod tests {
         let models = root.join("models");
         gaitd_weights::write(&models, &d.manifest, &d.networks()).unwrap();
         let frames = Path::new("FRAMES");
+        let models = roles::ModelsFrom::open(&models).unwrap();
         models_read_these_frames(&models, frames, &d.manifest, d.manifest.reward.gamma).unwrap();
         let mut other = d.manifest.clone();
         other.normalisation.obs_std[3] *= 2.0;
@@ -1353,7 +1356,7 @@ mod tests {
             .to_string();
         assert!(e.contains("γ") && e.contains("0.95"), "{e}");
         // A run's directory (checkpoints, no manifest) is not checked here.
-        models_read_these_frames(&root, frames, &other, 0.95).unwrap();
+        models_read_these_frames(&roles::ModelsFrom::open(&root).unwrap(), frames, &other, 0.95).unwrap();
         std::fs::remove_dir_all(&root).unwrap();
     }
 

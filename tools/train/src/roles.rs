@@ -387,7 +387,7 @@ pub fn train_dynamics(
     // The loss weights each physical slot's squared error (0 elsewhere) and divides by their
     // sum, so that all weights 1 is each physical slot's mean.
     let t_w = row(loss_weights)?;
-    let n_phys = loss_weights.iter().sum::<f32>() as f64;
+    let weight_sum = loss_weights.iter().sum::<f32>() as f64;
     // One rollout step: the model's next frame with the known slots from the data.
     let step = |o: &Tensor, a: &Tensor, truth_next: &Tensor| -> candle_core::Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[o.broadcast_sub(&t_mean)?.broadcast_div(&t_std)?, a.clone()], 1)?;
@@ -408,14 +408,14 @@ pub fn train_dynamics(
                 let safe = t_dstd.broadcast_add(&inv_mask)?;
                 let target = (&os[1] - &os[0])?.broadcast_sub(&t_dmean)?.broadcast_div(&safe)?;
                 let e = (d - target)?.sqr()?.broadcast_mul(&t_w)?.sum_all()?;
-                loss = (loss + (e / (b * n_phys))?)?;
+                loss = (loss + (e / (b * weight_sum))?)?;
             }
             let e = (&next - &os[k + 1])?
                 .broadcast_div(&t_std)?
                 .sqr()?
                 .broadcast_mul(&t_w)?
                 .sum_all()?;
-            loss = (loss + (e / (b * n_phys * h as f64))?)?;
+            loss = (loss + (e / (b * weight_sum * h as f64))?)?;
             o = next;
         }
         Ok(loss)
@@ -866,42 +866,64 @@ pub enum ModelStart {
     Exported { net: Network, rescale: Vec<f32> },
 }
 
-/// How `refit --models-from DIR` starts `role`: a weights directory (it has `manifest.toml`)
-/// gives its exported net, with `scales` (this fit's reward scales) against its own; a run
-/// gives its checkpoint.
-pub fn model_start(dir: &Path, role: &str, scales: &[f32; crate::targets::TERMS]) -> Result<ModelStart> {
-    if !dir.join("manifest.toml").exists() {
-        return Ok(ModelStart::Checkpoint(model_checkpoint(dir, role)));
-    }
-    let d = gaitd_weights::load(dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
-    let (net, rescale) = match role {
-        "dynamics" => (d.dynamics, vec![1.0; OBS_DIM]),
-        "reward" | "value" => {
-            let old = &d.manifest.reward.scales;
-            anyhow::ensure!(
-                old.len() == scales.len(),
-                "{}: {} reward scales, this fit has {}",
-                dir.display(),
-                old.len(),
-                scales.len()
-            );
-            let net = if role == "reward" { d.reward } else { d.value };
-            (net, old.iter().zip(scales).map(|(o, n)| o / n).collect())
-        }
-        _ => bail!("{role} is not one of the planner's models"),
-    };
-    Ok(ModelStart::Exported { net, rescale })
+/// Where `refit --models-from DIR` starts the planner's models, read once: a run's checkpoints,
+/// or the exported nets of a weights directory (it has `manifest.toml`).
+pub enum ModelsFrom {
+    Run(std::path::PathBuf),
+    Weights(std::path::PathBuf, Box<gaitd_weights::Dreamer>),
 }
 
-/// Every model `refit --models-from DIR` would start from loads into the nets of `hidden`
-/// (checked before a refit spends its time on data).
-pub fn check_model_starts(dir: &Path, hidden: &[usize]) -> Result<()> {
-    for (role, sizes) in model_nets(hidden) {
-        let start = model_start(dir, role, &[1.0; crate::targets::TERMS])?;
-        let k = sizes[sizes.len() - 1];
-        start_net(role, &sizes, Some(&start), (&vec![0.0; k], &vec![1.0; k]))?;
+impl ModelsFrom {
+    pub fn open(dir: &Path) -> Result<ModelsFrom> {
+        if !dir.join("manifest.toml").exists() {
+            return Ok(ModelsFrom::Run(dir.to_path_buf()));
+        }
+        let d = gaitd_weights::load(dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+        Ok(ModelsFrom::Weights(dir.to_path_buf(), Box::new(d)))
     }
-    Ok(())
+
+    pub fn dir(&self) -> &Path {
+        match self {
+            ModelsFrom::Run(d) | ModelsFrom::Weights(d, _) => d,
+        }
+    }
+
+    /// How `role` starts: a run's checkpoint, or the weights' net with `scales` (this fit's
+    /// reward scales) against the weights' own.
+    pub fn start(&self, role: &str, scales: &[f32; crate::targets::TERMS]) -> Result<ModelStart> {
+        let (dir, d) = match self {
+            ModelsFrom::Run(dir) => return Ok(ModelStart::Checkpoint(model_checkpoint(dir, role))),
+            ModelsFrom::Weights(dir, d) => (dir, d),
+        };
+        let (net, rescale) = match role {
+            "dynamics" => (d.dynamics.clone(), vec![1.0; OBS_DIM]),
+            "reward" | "value" => {
+                let old = &d.manifest.reward.scales;
+                anyhow::ensure!(
+                    old.len() == scales.len(),
+                    "{}: {} reward scales, this fit has {}",
+                    dir.display(),
+                    old.len(),
+                    scales.len()
+                );
+                let net = if role == "reward" { &d.reward } else { &d.value };
+                (net.clone(), old.iter().zip(scales).map(|(o, n)| o / n).collect())
+            }
+            _ => bail!("{role} is not one of the planner's models"),
+        };
+        Ok(ModelStart::Exported { net, rescale })
+    }
+
+    /// Every model loads into the nets of `hidden` (checked before a refit spends its time on
+    /// data).
+    pub fn check(&self, hidden: &[usize]) -> Result<()> {
+        for (role, sizes) in model_nets(hidden) {
+            let start = self.start(role, &[1.0; crate::targets::TERMS])?;
+            let k = sizes[sizes.len() - 1];
+            start_net(role, &sizes, Some(&start), (&vec![0.0; k], &vec![1.0; k]))?;
+        }
+        Ok(())
+    }
 }
 
 /// A fresh net, or one started from `init`; `stats` (mean, std of the fit's targets) unfold
@@ -1063,11 +1085,12 @@ mod tests {
             vars.save(model_checkpoint(&dir, role)).unwrap();
             saved.push((role, sizes, net));
         }
-        check_model_starts(&dir, &hidden).unwrap();
+        let from = ModelsFrom::open(&dir).unwrap();
+        from.check(&hidden).unwrap();
         // Started from the checkpoint, a net computes the saved one's function, not a fresh one's.
         for (role, sizes, net) in &saved {
             let x = Tensor::ones((2, sizes[0]), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
-            let start = model_start(&dir, role, &[1.0; crate::targets::TERMS]).unwrap();
+            let start = from.start(role, &[1.0; crate::targets::TERMS]).unwrap();
             assert!(matches!(start, ModelStart::Checkpoint(_)), "{role}");
             let k = vec![0.0; sizes[sizes.len() - 1]];
             let (_, started) = start_net(role, sizes, Some(&start), (&k, &k)).unwrap();
@@ -1079,13 +1102,13 @@ mod tests {
             assert_eq!(diff(&started), 0.0, "{role}");
             assert!(diff(&fresh) > 0.0, "{role}");
         }
-        let e = format!("{:#}", check_model_starts(&dir, &[32, 8]).unwrap_err());
+        let e = format!("{:#}", from.check(&[32, 8]).unwrap_err());
         assert!(
             e.contains("reward from") && e.contains("reward.safetensors"),
             "{e}"
         );
         std::fs::remove_file(model_checkpoint(&dir, "value")).unwrap();
-        let e = format!("{:#}", check_model_starts(&dir, &hidden).unwrap_err());
+        let e = format!("{:#}", from.check(&hidden).unwrap_err());
         assert!(e.contains("value from") && e.contains("value.safetensors"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -1099,7 +1122,8 @@ mod tests {
         let old_scales = [0.5f32, 130.0, 2.0, 5.0];
         d.manifest.reward.scales = old_scales.to_vec();
         gaitd_weights::write(&dir, &d.manifest, &d.networks()).unwrap();
-        check_model_starts(&dir, &hidden).unwrap();
+        let from = ModelsFrom::open(&dir).unwrap();
+        from.check(&hidden).unwrap();
         let new_scales = [0.6f32, 120.0, 2.5, 4.0];
         for (role, sizes) in model_nets(&hidden) {
             let k = sizes[sizes.len() - 1];
@@ -1114,7 +1138,7 @@ mod tests {
                     }
                 })
                 .collect();
-            let start = model_start(&dir, role, &new_scales).unwrap();
+            let start = from.start(role, &new_scales).unwrap();
             let (_, net) = start_net(role, &sizes, Some(&start), (&mean, &std)).unwrap();
             let stored = match role {
                 "dynamics" => &d.dynamics,
@@ -1143,7 +1167,7 @@ mod tests {
                 );
             }
         }
-        let e = format!("{:#}", check_model_starts(&dir, &[32, 8]).unwrap_err());
+        let e = format!("{:#}", from.check(&[32, 8]).unwrap_err());
         assert!(e.contains("reward") && e.contains("layer sizes"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
