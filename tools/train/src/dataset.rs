@@ -41,6 +41,9 @@ pub struct Episode {
     /// touching; FR, FL, RR, RL) and the trunk's height, m.
     pub contact: Vec<[f32; 4]>,
     pub height: Vec<f32>,
+    /// Truth, where the dataset records it (empty otherwise): the magnitude of the push on
+    /// the trunk from the start of the tick, N.
+    pub push_n: Vec<f32>,
 }
 
 impl Episode {
@@ -188,6 +191,11 @@ fn load_shard(
             s.ticks
         );
     }
+    let push = if s.has("push") {
+        s.f32s("push", 3)?
+    } else {
+        Vec::new()
+    };
     let base_pos = if s.has("base_pos") {
         s.f32s("base_pos", 3)?
     } else {
@@ -257,6 +265,10 @@ fn load_shard(
             }
             if !base_pos.is_empty() {
                 e.height.push(base_pos[t * 3 + 2]);
+            }
+            if !push.is_empty() {
+                let f: [f32; 3] = arr(&push, t);
+                e.push_n.push(f.iter().map(|x| x * x).sum::<f32>().sqrt());
             }
         }
         out.push(e);

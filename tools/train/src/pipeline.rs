@@ -1250,12 +1250,20 @@ pub fn load_metrics(run: &Path) -> Result<Metrics> {
 /// the held-out episodes of the finished run `run` (its split), rolled out as the planner
 /// does with the weights' estimator: one run's model scored on another run's data.
 pub fn score_dynamics(run: &Path, weights: Option<&Path>) -> Result<roles::HeldOutDynamics> {
+    let (old, w, corpus) = framed_corpus(run, weights)?;
+    let estimator = Estimator::new(&w.estimator, &w.manifest.normalisation, Kernel::best())?;
+    roles::score_exported_dynamics(&corpus, &w.dynamics, old.preset.horizon, Some(&estimator))
+}
+
+/// The finished run `run`'s episodes and split, framed by the estimator and normalisation of
+/// `weights` (default: the run's own), as `refit --policy-of` frames them; with the run's
+/// report and the weights.
+pub fn framed_corpus(run: &Path, weights: Option<&Path>) -> Result<(Metrics, Dreamer, Corpus)> {
     let old = load_metrics(run)?;
     let dir = weights.map_or_else(|| run.join("weights"), Path::to_path_buf);
     let w = gaitd_weights::load(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
     let corpus = run_corpus(run, &old, &w)?;
-    let estimator = Estimator::new(&w.estimator, &w.manifest.normalisation, Kernel::best())?;
-    roles::score_exported_dynamics(&corpus, &w.dynamics, old.preset.horizon, Some(&estimator))
+    Ok((old, w, corpus))
 }
 
 /// `to` as a copy of the tree `from`, by hard links where the file system allows.

@@ -489,8 +489,20 @@ pub fn score_dynamics(
     estimator: Option<&gaitd_planner::Estimator>,
     delta: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
 ) -> Result<HeldOutDynamics> {
+    score_dynamics_where(c, horizon, estimator, delta, &|_, _| true)
+}
+
+/// [`score_dynamics`] over the held-out rollout starts (episode, tick) that `keep` keeps.
+pub fn score_dynamics_where(
+    c: &Corpus,
+    horizon: usize,
+    estimator: Option<&gaitd_planner::Estimator>,
+    delta: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
+    keep: &dyn Fn(usize, usize) -> bool,
+) -> Result<HeldOutDynamics> {
     let h = horizon.max(1);
-    let va = c.samples(&c.val, |_| h);
+    let mut va = c.samples(&c.val, |_| h);
+    va.retain(|&(e, t)| keep(e, t));
     let mask = physical_mask();
     let row = |v: &[f32]| tensor(v.to_vec(), 1, OBS_DIM);
     let (t_mean, t_std, t_mask) = (row(&c.mean)?, row(&c.std)?, row(&mask)?);
@@ -607,6 +619,17 @@ pub fn score_exported_dynamics(
     horizon: usize,
     estimator: Option<&gaitd_planner::Estimator>,
 ) -> Result<HeldOutDynamics> {
+    score_exported_dynamics_where(c, net, horizon, estimator, &|_, _| true)
+}
+
+/// [`score_exported_dynamics`] over the held-out rollout starts that `keep` keeps.
+pub fn score_exported_dynamics_where(
+    c: &Corpus,
+    net: &Network,
+    horizon: usize,
+    estimator: Option<&gaitd_planner::Estimator>,
+    keep: &dyn Fn(usize, usize) -> bool,
+) -> Result<HeldOutDynamics> {
     anyhow::ensure!(
         net.inputs() == IN && net.outputs() == OBS_DIM,
         "the dynamics network {} maps {} inputs to {} outputs (this layout: {IN} to {OBS_DIM})",
@@ -615,7 +638,7 @@ pub fn score_exported_dynamics(
         net.outputs()
     );
     let (_vars, mlp) = crate::mlp::from_network(net)?;
-    score_dynamics(c, horizon, estimator, |x| mlp.forward(x))
+    score_dynamics_where(c, horizon, estimator, |x| mlp.forward(x), keep)
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -1022,6 +1045,31 @@ mod tests {
         }
         assert_eq!(physical_mask(), planner);
         assert_eq!(physical_mask().iter().sum::<f32>() as usize, slot::PREDICTED_LEN);
+    }
+
+    #[test]
+    fn the_zero_change_predictor_scores_one_and_keep_picks_the_starts() {
+        let episode = |n: usize, phase: f32| Episode {
+            frames: (0..n)
+                .map(|t| std::array::from_fn(|j| (0.1 * t as f32 + j as f32 + phase).sin()))
+                .collect(),
+            executed: vec![[0.0; ACTION_DIM]; n],
+            ..Episode::default()
+        };
+        let c = Corpus::new(vec![episode(40, 0.0), episode(30, 0.5)], vec![0, 1], vec![0, 1]);
+        let zero = |x: &Tensor| Tensor::zeros((x.dim(0)?, OBS_DIM), candle_core::DType::F32, x.device());
+        let h = 6;
+        let all = score_dynamics(&c, h, None, zero).unwrap();
+        assert_eq!(all.starts, [40 - h + 30 - h, 0]);
+        for g in &all.all {
+            assert!(g.multi_step_zero_change > 0.0, "{g:?}");
+            assert_eq!(g.multi_step, g.multi_step_zero_change, "{g:?}");
+            assert_eq!(g.one_step, g.one_step_zero_change, "{g:?}");
+        }
+        let first = score_dynamics_where(&c, h, None, zero, &|e, t| e == 1 && t < 10).unwrap();
+        assert_eq!(first.starts, [10, 0]);
+        let none = score_dynamics_where(&c, h, None, zero, &|_, _| false).unwrap();
+        assert_eq!(none.starts, [0, 0]);
     }
 
     #[test]

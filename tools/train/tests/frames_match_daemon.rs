@@ -32,9 +32,13 @@ fn a_recorded_tick_gives_the_daemons_frame() {
     let _ = std::fs::remove_dir_all(&dir);
     let e = &eps[0];
     assert!(e.len() > 300, "{} ticks", e.len());
-    // The truth beside the frames: every tick's contacts and trunk height; standing, the feet
-    // touch the ground and the trunk is above it.
-    assert_eq!((e.contact.len(), e.height.len()), (e.len(), e.len()));
+    // The truth beside the frames: every tick's contacts, trunk height and push; standing, the
+    // feet touch the ground and the trunk is above it.
+    assert_eq!(
+        (e.contact.len(), e.height.len(), e.push_n.len()),
+        (e.len(), e.len(), e.len())
+    );
+    assert!(e.push_n.iter().all(|&f| f.is_finite() && f >= 0.0));
     assert!(e.contact.iter().flatten().all(|&c| c == 0.0 || c == 1.0));
     let last = e.len() - 1;
     assert!(
