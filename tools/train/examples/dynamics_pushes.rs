@@ -99,22 +99,10 @@ fn main() -> Result<()> {
         let t0 = Instant::now();
         let s =
             roles::score_exported_dynamics_where(&corpus, &w.dynamics, h, Some(&estimator), keep.as_ref())?;
-        let cells: Vec<String> = roles::PHYSICAL
-            .iter()
-            .map(|(g, _)| {
-                s.all.iter().find(|e| e.group == *g).map_or("—".into(), |e| {
-                    format!(
-                        "{:.3} ({:.3})",
-                        e.multi_step / e.multi_step_zero_change,
-                        e.one_step / e.one_step_zero_change
-                    )
-                })
-            })
-            .collect();
         println!(
             "| {name} | {} | {} | {:.0} |",
             s.starts[0] + s.starts[1],
-            cells.join(" | "),
+            gaitd_train::report::ratio_cells(&s.all),
             t0.elapsed().as_secs_f64()
         );
     }

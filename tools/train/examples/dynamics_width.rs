@@ -82,19 +82,6 @@ fn main() -> Result<()> {
             Some(&start),
         )?;
         let c = &m.curve;
-        let cell = |g: &str| {
-            m.groups
-                .iter()
-                .find(|e| e.group == g)
-                .map_or("—".to_string(), |e| {
-                    format!(
-                        "{:.3} ({:.3})",
-                        e.multi_step / e.multi_step_zero_change,
-                        e.one_step / e.one_step_zero_change
-                    )
-                })
-        };
-        let cells: Vec<String> = roles::PHYSICAL.iter().map(|(g, _)| cell(g)).collect();
         println!(
             "| {hidden:?} | {} ({}) | {:.4} | {:.4} | {:.4} | {} | {:.0} |",
             c.val.len(),
@@ -105,7 +92,7 @@ fn main() -> Result<()> {
                 .get(c.best_epoch.wrapping_sub(1))
                 .copied()
                 .unwrap_or(f64::NAN),
-            cells.join(" | "),
+            gaitd_train::report::ratio_cells(&m.groups),
             t0.elapsed().as_secs_f64()
         );
     }

@@ -288,9 +288,25 @@ fn dynamics_table(s: &mut String, horizon: usize, groups: &[crate::roles::GroupE
             g.one_step_zero_change,
             g.multi_step,
             g.multi_step_zero_change,
-            g.multi_step / g.multi_step_zero_change.max(1e-12)
+            g.ratios().0
         );
     }
+}
+
+/// One markdown cell per physical slot group, in [`crate::roles::PHYSICAL`]'s order: the
+/// open-loop error over zero change, the one-step one in brackets ("—" for a group not in
+/// `groups`).
+pub fn ratio_cells(groups: &[crate::roles::GroupError]) -> String {
+    let cells: Vec<String> = crate::roles::PHYSICAL
+        .iter()
+        .map(|(name, _)| {
+            groups.iter().find(|g| g.group == *name).map_or("—".into(), |g| {
+                let (multi, one) = g.ratios();
+                format!("{multi:.3} ({one:.3})")
+            })
+        })
+        .collect();
+    cells.join(" | ")
 }
 
 /// `gaitd-train score-dynamics`' report: one weights directory's dynamics on one run's
@@ -322,4 +338,32 @@ pub fn held_out_dynamics_markdown(h: &crate::roles::HeldOutDynamics, run: &Path,
         dynamics_table(&mut s, h.horizon, groups);
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::roles::GroupError;
+
+    #[test]
+    fn ratio_cells_follow_the_physical_groups_and_mark_the_missing() {
+        let g = |group: &str, one: f64, multi: f64| GroupError {
+            group: group.into(),
+            one_step: one,
+            one_step_zero_change: 2.0,
+            multi_step: multi,
+            multi_step_zero_change: 4.0,
+        };
+        // Out of order, one group absent, one not physical.
+        let groups = [
+            g("joint_vel", 1.0, 1.0),
+            g("projected_gravity", 0.5, 2.0),
+            g("base_lin_vel_dynamics", 9.0, 9.0),
+            g("base_ang_vel", 1.5, 3.0),
+            g("joint_pos", 0.2, 0.4),
+        ];
+        assert_eq!(
+            super::ratio_cells(&groups),
+            "0.500 (0.250) | 0.750 (0.750) | — | 0.100 (0.100) | 0.250 (0.500)"
+        );
+    }
 }

@@ -335,6 +335,16 @@ pub struct GroupError {
     pub multi_step_zero_change: f64,
 }
 
+impl GroupError {
+    /// The open-loop and the one-step error over the zero-change predictor's.
+    pub fn ratios(&self) -> (f64, f64) {
+        (
+            self.multi_step / self.multi_step_zero_change.max(1e-12),
+            self.one_step / self.one_step_zero_change.max(1e-12),
+        )
+    }
+}
+
 /// The held-out group of the dynamics' own velocity prediction, beside `base_lin_vel` (what
 /// the planner's rollouts carry) when the held-out rollouts run the estimator.
 pub const DYNAMICS_OWN_VELOCITY: &str = "base_lin_vel_dynamics";
